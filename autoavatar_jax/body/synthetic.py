@@ -313,7 +313,7 @@ def _uv_atlas(vertices, faces, pack_resolution):
     atlas.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
     pack = xatlas.PackOptions()
     pack.resolution = pack_resolution
-    pack.padding = 2
+    pack.padding = max(2, pack_resolution // 128)
     pack.bilinear = True
     pack.blockAlign = False
     chart = xatlas.ChartOptions()
@@ -340,7 +340,7 @@ def synthetic_body(
     vertices = np.asarray(mesh.vertices, np.float64)
     faces = np.asarray(mesh.faces, np.int64)
     joints = rest_joints()
-    weights = _skinning_weights(vertices, faces, parts, sharpness=0.004, diffusion=0.025)
+    weights = _skinning_weights(vertices, faces, parts, sharpness=0.01, diffusion=0.06)
     regressor = _joint_regressor(vertices, joints)
     normals = np.asarray(mesh.vertex_normals)
     model = make_body_model(
