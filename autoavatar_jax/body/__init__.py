@@ -1,0 +1,26 @@
+"""The articulated body: SMPL-format models, UV space, observer points, a synthetic body."""
+
+from autoavatar_jax.body.model import (
+    SMPL_JOINT_NAMES,
+    SMPL_PARENTS,
+    BodyModel,
+    LBSResult,
+    face_normals,
+    lbs,
+    make_body_model,
+    vertex_normals,
+)
+from autoavatar_jax.body.observers import (
+    extremity_mask,
+    farthest_point_observers,
+    joint_association,
+    observer_count,
+)
+from autoavatar_jax.body.uv import UVLayout, UVRaster, from_uv, load_uv_layout, rasterize, to_uv
+
+__all__ = [
+    "SMPL_JOINT_NAMES", "SMPL_PARENTS", "BodyModel", "LBSResult", "UVLayout", "UVRaster",
+    "extremity_mask", "face_normals", "farthest_point_observers", "from_uv", "joint_association",
+    "lbs", "load_uv_layout", "make_body_model", "observer_count", "rasterize", "to_uv",
+    "vertex_normals",
+]  # fmt: skip

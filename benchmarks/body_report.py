@@ -1,0 +1,74 @@
+"""Synthetic body statistics and LBS timings, printed as JSON.
+
+python benchmarks/body_report.py [--num-vertices 7000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from autoavatar_jax.body.model import lbs
+from autoavatar_jax.body.synthetic import everyday_poses, flipped_faces, synthetic_body
+from autoavatar_jax.body.uv import from_uv, rasterize, to_uv, uv_coverage
+
+
+def timed(fn, *args, repeats=20):
+    jax.block_until_ready(fn(*args))
+    start = time.perf_counter()
+    for _ in range(repeats):
+        jax.block_until_ready(fn(*args))
+    return (time.perf_counter() - start) / repeats
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--num-vertices", type=int, default=7000)
+    args = parser.parse_args()
+
+    start = time.perf_counter()
+    model, layout = synthetic_body(args.num_vertices)
+    build_seconds = time.perf_counter() - start
+
+    poses = everyday_poses()
+    flipped = np.asarray(flipped_faces(model, jnp.asarray(np.stack(list(poses.values())))))
+    vertices = np.asarray(model.v_template)
+    smooth = np.stack([np.sin(4 * np.pi * vertices[:, 0]) * np.cos(4 * np.pi * vertices[:, 1]),
+                       np.cos(4 * np.pi * vertices[:, 2] + vertices[:, 1])], axis=1)
+    uv = {}
+    for resolution in (64, 128, 256):
+        raster = rasterize(layout, resolution)
+        error = np.abs(np.asarray(from_uv(raster, to_uv(raster, jnp.asarray(smooth, jnp.float32)))) - smooth)
+        uv[str(resolution)] = {
+            **uv_coverage(raster, model.num_vertices),
+            "round_trip_error_median": float(np.median(error)),
+            "round_trip_error_p99": float(np.percentile(error, 99)),
+        }
+
+    pose_lbs = jax.jit(lambda p: lbs(model, p).vertices)
+    key = jax.random.key(0)
+    timings = {}
+    for batch in (1, 64):
+        p = 0.3 * jax.random.normal(key, (batch, 75))
+        timings[f"lbs_batch{batch}_ms"] = 1e3 * timed(pose_lbs, p)
+
+    print(json.dumps({
+        "device": str(jax.devices()[0]),
+        "vertices": model.num_vertices,
+        "faces": int(model.faces.shape[0]),
+        "build_seconds": round(build_seconds, 2),
+        "height_m": float(vertices[:, 1].max() - vertices[:, 1].min()),
+        "flipped_face_fraction": {k: float(v) for k, v in zip(poses, flipped.mean(axis=1))},
+        "flipped_face_fraction_all_poses": float(flipped.mean()),
+        "uv": uv,
+        **timings,
+    }, indent=2))
+
+
+if __name__ == "__main__":
+    main()
