@@ -1,5 +1,6 @@
 """The articulated body: SMPL-format models, UV space, observer points, a synthetic body."""
 
+from autoavatar_jax.body.io import bake_betas, load_body_model, save_body_model
 from autoavatar_jax.body.model import (
     SMPL_JOINT_NAMES,
     SMPL_PARENTS,
@@ -20,6 +21,7 @@ from autoavatar_jax.body.uv import UVLayout, UVRaster, from_uv, load_uv_layout, 
 
 __all__ = [
     "SMPL_JOINT_NAMES", "SMPL_PARENTS", "BodyModel", "LBSResult", "UVLayout", "UVRaster",
+    "bake_betas", "load_body_model", "save_body_model",
     "extremity_mask", "face_normals", "farthest_point_observers", "from_uv", "joint_association",
     "lbs", "load_uv_layout", "make_body_model", "observer_count", "rasterize", "to_uv",
     "vertex_normals",

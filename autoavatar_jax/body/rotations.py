@@ -27,12 +27,15 @@ def skew(v):
 
 
 def _angle_terms(theta_sq):
-    """sin(t)/t, (1-cos t)/t^2 and t for t = sqrt(theta_sq), finite with finite grads at 0."""
+    """sin(t)/t and (1-cos t)/t^2 for t = sqrt(theta_sq), finite with finite grads at 0."""
     small = theta_sq < _SMALL_ANGLE_SQ
     safe_sq = jnp.where(small, 1.0, theta_sq)
     theta = jnp.sqrt(safe_sq)
     sinc = jnp.where(small, 1.0 - theta_sq / 6.0, jnp.sin(theta) / theta)
-    cosc = jnp.where(small, 0.5 - theta_sq / 24.0, (1.0 - jnp.cos(theta)) / safe_sq)
+    # 1 - cos t = 2 sin^2(t/2): the direct form cancels in float32 for small t, which costs
+    # about 1e-4 of absolute accuracy in the Jacobian just above the Taylor threshold.
+    half_sinc = jnp.sin(0.5 * theta) / (0.5 * theta)
+    cosc = jnp.where(small, 0.5 - theta_sq / 24.0, 0.5 * half_sinc**2)
     return sinc, cosc
 
 
