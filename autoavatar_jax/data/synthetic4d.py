@@ -1,0 +1,277 @@
+"""A synthetic DFaust-like subject, written in exactly the files a DFaust user has.
+
+python -m autoavatar_jax.data.synthetic4d --out DIR [--seed S] [--frames N] [--sequences a,b]
+
+Subject 90001 (male) performs DFaust's 14 motions with oscillator-driven soft tissue
+(`softtissue`). Its scans are the deformed surface re-meshed to another topology, with 1 mm
+noise, holes at the armpits, soles and crown, and small detached fragments off the body; its
+AMASS poses carry a MoSh-like fitting error. Written under DIR:
+
+  DFaust_67/90001/90001_<sequence>_poses.npz, DFaust_67/90001/shape.npz   (AMASS, z-up)
+  scans/90001/<sequence>/<sequence>.<frame:06d>.ply                      (y-up)
+  registrations_m.hdf5                                                    (exact surfaces)
+  SMPL/synthetic_male.npz, SMPL/synthetic_male.obj                        (body model, UVs)
+  animation/90001_dance_poses.npz                                         (unseen motion)
+  truth/90001/<sequence>.npz, truth/90001/summary.json                    (generator truth)
+
+Deterministic for a seed; each sequence draws from its own stream, so any subset of
+sequences is generated identically. A finished sequence is skipped on re-run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.ndimage
+import trimesh
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from autoavatar_jax.body.io import save_body_model
+from autoavatar_jax.body.model import SMPL_JOINT_NAMES, BodyModel
+from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from autoavatar_jax.body.synthetic import synthetic_body
+from autoavatar_jax.body.uv import UVLayout, save_obj_uv
+from autoavatar_jax.data import formats
+from autoavatar_jax.data.motions import DEFAULT_LENGTHS, FPS, UNSEEN_MOTIONS, motion
+from autoavatar_jax.data.softtissue import default_regions, deform, simulate
+
+SUBJECT = "90001"
+GENDER = "male"
+BODY_NAME = "synthetic_male"
+J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanSettings:
+    """How scans depart from the true surface."""
+
+    vertices: int = 12000
+    noise_m: float = 0.001
+    fragments: tuple = (1, 3)
+    fragment_distance_m: tuple = (0.15, 0.35)
+    joint_error_deg: float = 1.5
+    root_error_m: float = 0.003
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanTopology:
+    """A re-meshing of the template: scan vertex i lies at barycentric (S,3) coordinates of
+    template face face_index (S,); faces (F',3) connect scan vertices, holes already cut."""
+
+    face_index: np.ndarray
+    barycentric: np.ndarray
+    faces: np.ndarray
+
+    def place(self, template_faces: np.ndarray, surface: np.ndarray) -> np.ndarray:
+        """Scan vertices (S,3) on a deformed template surface (N,3)."""
+        corners = surface[template_faces[self.face_index]]
+        return np.einsum("sk,ska->sa", self.barycentric, corners)
+
+
+def scan_topology(model: BodyModel, vertices: int) -> ScanTopology:
+    """Re-meshes the template (subdivision then quadric decimation, so no vertex or face of
+    the template survives) and cuts the holes a scanner leaves at armpits, soles and crown."""
+    template = trimesh.Trimesh(np.asarray(model.v_template), np.asarray(model.faces), process=False)
+    fine_v, fine_f = trimesh.remesh.subdivide(template.vertices, template.faces)
+    while len(fine_f) < 3 * vertices:
+        fine_v, fine_f = trimesh.remesh.subdivide(fine_v, fine_f)
+    remeshed = trimesh.Trimesh(fine_v, fine_f).simplify_quadric_decimation(face_count=2 * vertices)
+    points, _, face_index = trimesh.proximity.closest_point(template, remeshed.vertices)
+    barycentric = trimesh.triangles.points_to_barycentric(template.triangles[face_index], points)
+    barycentric = np.clip(barycentric, 0.0, None)
+    barycentric /= barycentric.sum(axis=1, keepdims=True)
+
+    joints = np.asarray(model.rest_joints())
+    centroids = remeshed.triangles_center
+    normals = remeshed.face_normals
+    holes = np.zeros(len(centroids), bool)
+    for side in ("left", "right"):
+        armpit = joints[J[f"{side}_shoulder"]] + np.array([0.0, -0.07, 0.0])
+        holes |= np.linalg.norm(centroids - armpit, axis=1) < 0.045
+        ankle = joints[J[f"{side}_ankle"]]
+        holes |= (centroids[:, 1] < ankle[1] - 0.06) & (normals[:, 1] < -0.7)
+    crown = remeshed.vertices[:, 1].max()
+    holes |= (centroids[:, 1] > crown - 0.02) & (normals[:, 1] > 0.7)
+    kept = remeshed.faces[~holes]
+    used = np.unique(kept)
+    remap = np.full(len(remeshed.vertices), -1)
+    remap[used] = np.arange(len(used))
+    return ScanTopology(face_index[used], barycentric[used], remap[kept])
+
+
+def _fragments(rng, body: np.ndarray, tree: cKDTree, settings: ScanSettings):
+    """Small detached blobs (vertices, faces) at least fragment_distance_m[0] from the body."""
+    vertices, faces = [], []
+    offset = 0
+    for _ in range(rng.integers(settings.fragments[0], settings.fragments[1] + 1)):
+        for _attempt in range(50):
+            direction = rng.normal(size=3)
+            direction /= np.linalg.norm(direction)
+            centre = body[rng.integers(len(body))] + direction * rng.uniform(*settings.fragment_distance_m)
+            if tree.query(centre)[0] >= settings.fragment_distance_m[0]:
+                break
+        blob = trimesh.creation.icosphere(subdivisions=1, radius=rng.uniform(0.01, 0.03))
+        vertices.append(blob.vertices + centre)
+        faces.append(blob.faces + offset)
+        offset += len(blob.vertices)
+    return np.concatenate(vertices), np.concatenate(faces)
+
+
+def _smooth_noise(rng, shape, sigma_frames, std):
+    """Temporally correlated Gaussian noise with the given per-sample std, shape (T,...)."""
+    noise = scipy.ndimage.gaussian_filter1d(rng.normal(size=shape), sigma_frames, axis=0, mode="wrap")
+    return noise * std / max(noise.std(), 1e-12)
+
+
+def fitted_poses(rng, poses, settings: ScanSettings) -> np.ndarray:
+    """MoSh-like fits (T,75): each joint rotated by a slowly varying error of about
+    joint_error_deg, the root shifted by about root_error_m."""
+    t = len(poses)
+    rotations = np.asarray(axis_angle_to_matrix(poses[:, 3:].reshape(t, 24, 3)), np.float64)
+    error = _smooth_noise(rng, (t, 24, 3), 4.0, np.radians(settings.joint_error_deg) / np.sqrt(3))
+    perturbed = rotations @ np.asarray(axis_angle_to_matrix(error.astype(np.float32)), np.float64)
+    fitted = np.array(poses, np.float64)
+    fitted[:, 3:] = np.asarray(matrix_to_axis_angle(perturbed.astype(np.float32))).reshape(t, 72)
+    fitted[:, :3] += _smooth_noise(rng, (t, 3), 4.0, settings.root_error_m / np.sqrt(3))
+    return fitted.astype(np.float32)
+
+
+def _write_npz_atomic(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp.npz")
+    np.savez(temporary, **arrays)
+    os.replace(temporary, path)
+
+
+def _sequence_stream(seed: int, name: str) -> np.random.Generator:
+    index = list(DEFAULT_LENGTHS).index(name)
+    return np.random.default_rng([seed, index])
+
+
+def generate_sequence(
+    out: Path, name: str, model: BodyModel, topology: ScanTopology, seed: int,
+    frames: int | None, settings: ScanSettings, progress=None,
+) -> dict:
+    """Writes one DFaust sequence (AMASS file, scans, truth) and returns its statistics."""
+    rng = _sequence_stream(seed, name)
+    true_poses = motion(name, min(frames, DEFAULT_LENGTHS[name]) if frames else None)
+    tissue = simulate(model, true_poses, fps=FPS)
+    surfaces = deform(model, true_poses, tissue["offsets"])
+    fitted = fitted_poses(rng, true_poses, settings)
+    root = np.asarray(model.rest_joints())[0]
+    poses156, trans = formats.smpl_to_amass_poses(fitted, root)
+    formats.write_amass_npz(formats.amass_path(out, SUBJECT, name), poses156, trans, np.zeros(16), GENDER, FPS)
+
+    template_faces = np.asarray(model.faces)
+    for frame, surface in enumerate(surfaces):
+        scan = topology.place(template_faces, surface)
+        scan = scan + rng.normal(scale=settings.noise_m, size=scan.shape)
+        blob_v, blob_f = _fragments(rng, surface, cKDTree(surface), settings)
+        vertices = np.concatenate([scan, blob_v])
+        faces = np.concatenate([topology.faces, blob_f + len(scan)])
+        formats.write_scan(formats.scan_path(out, SUBJECT, name, frame), vertices, faces)
+        if progress is not None:
+            progress.update(1)
+
+    dynamic = np.linalg.norm(tissue["dynamic"], axis=-1)
+    moving = dynamic.max(axis=0) > 0.002
+    stats = {
+        "frames": len(true_poses),
+        "dynamic_peak_mm": float(1000 * dynamic.max()),
+        "dynamic_rms_mm": float(1000 * np.sqrt(np.mean(dynamic[:, moving] ** 2))) if moving.any() else 0.0,
+        "offset_peak_mm": float(1000 * np.linalg.norm(tissue["offsets"], axis=-1).max()),
+    }
+    _write_npz_atomic(
+        out / "truth" / SUBJECT / f"{name}.npz",
+        true_poses=true_poses,
+        fitted_poses=fitted,
+        region_displacement=tissue["region_displacement"],
+        region_names=np.array([r.name for r in default_regions()]),
+        registration=surfaces.astype(np.float32),
+        stats=np.array(json.dumps(stats)),
+    )
+    return stats
+
+
+def generate_subject(
+    out, *, seed: int = 0, frames: int | None = None, sequences=None,
+    body: tuple[BodyModel, UVLayout] | None = None, settings: ScanSettings = ScanSettings(),
+    show_progress: bool = True,
+) -> dict:
+    """Generates (or completes) the synthetic subject under `out`; returns the summary that
+    is also written to out/truth/90001/summary.json. `body` defaults to synthetic_body()."""
+    out = Path(out)
+    names = list(formats.DFAUST_SEQUENCES) if sequences is None else list(sequences)
+    unknown = [n for n in names if n not in formats.DFAUST_SEQUENCES]
+    if unknown:
+        raise ValueError(f"unknown DFaust sequences {unknown}; valid: {', '.join(formats.DFAUST_SEQUENCES)}")
+    started = time.perf_counter()
+    model, layout = synthetic_body() if body is None else body
+    smpl_dir = out / "SMPL"
+    smpl_dir.mkdir(parents=True, exist_ok=True)
+    save_body_model(model, smpl_dir / f"{BODY_NAME}.npz")
+    save_obj_uv(smpl_dir / f"{BODY_NAME}.obj", np.asarray(model.v_template), np.asarray(model.faces), layout)
+    formats.write_shape_npz(formats.shape_path(out, SUBJECT), np.zeros(16), GENDER)
+
+    truth_dir = out / "truth" / SUBJECT
+    settings_record = {"seed": seed, "frames": frames, "num_vertices": model.num_vertices,
+                       "scan": dataclasses.asdict(settings)}
+    todo = [n for n in names if not _finished(truth_dir, n, settings_record)]
+    topology = scan_topology(model, settings.vertices) if todo else None
+    lengths = {n: min(frames, DEFAULT_LENGTHS[n]) if frames else DEFAULT_LENGTHS[n] for n in todo}
+    with tqdm(total=sum(lengths.values()), desc="synthetic scans", unit="scan", disable=not show_progress) as bar:
+        for name in todo:
+            bar.set_postfix_str(name)
+            generate_sequence(out, name, model, topology, seed, frames, settings, bar)
+            (truth_dir / f"{name}.json").write_text(json.dumps(settings_record))
+
+    for name in UNSEEN_MOTIONS:
+        poses = motion(name, min(frames, DEFAULT_LENGTHS[name]) if frames else None)
+        poses156, trans = formats.smpl_to_amass_poses(poses, np.asarray(model.rest_joints())[0])
+        formats.write_amass_npz(out / "animation" / f"{SUBJECT}_{name}_poses.npz", poses156, trans, np.zeros(16), GENDER, FPS)
+
+    stats, registrations = {}, {}
+    for name in names:
+        with np.load(truth_dir / f"{name}.npz") as truth:
+            stats[name] = json.loads(str(truth["stats"]))
+            registrations[f"{SUBJECT}_{name}"] = np.transpose(truth["registration"], (1, 2, 0))
+    formats.write_registrations(formats.registrations_path(out, GENDER), registrations, np.asarray(model.faces))
+    summary = {"subject": SUBJECT, "gender": GENDER, **settings_record, "sequences": stats,
+               "seconds": round(time.perf_counter() - started, 2)}
+    (truth_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _finished(truth_dir: Path, name: str, settings_record: dict) -> bool:
+    marker = truth_dir / f"{name}.json"
+    return marker.exists() and (truth_dir / f"{name}.npz").exists() and json.loads(marker.read_text()) == settings_record
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m autoavatar_jax.data.synthetic4d", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True, help="data root to write")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=None, help="cap every sequence at N frames")
+    parser.add_argument("--sequences", type=str, default=None, help="comma-separated subset of the 14 DFaust motions")
+    parser.add_argument("--num-vertices", type=int, default=7000, help="body template vertex count")
+    args = parser.parse_args(argv)
+    sequences = args.sequences.split(",") if args.sequences else None
+    body = synthetic_body(args.num_vertices)
+    summary = generate_subject(args.out, seed=args.seed, frames=args.frames, sequences=sequences, body=body)
+    for name, s in summary["sequences"].items():
+        print(f"{name:22s} {s['frames']:4d} frames  soft tissue peak {s['dynamic_peak_mm']:5.1f} mm  rms {s['dynamic_rms_mm']:4.1f} mm")
+    print(f"wrote {args.out} in {summary['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
