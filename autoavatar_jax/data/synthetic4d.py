@@ -222,8 +222,9 @@ def generate_subject(
     formats.write_shape_npz(formats.shape_path(out, SUBJECT), np.zeros(16), GENDER)
 
     truth_dir = out / "truth" / SUBJECT
-    settings_record = {"seed": seed, "frames": frames, "num_vertices": model.num_vertices,
-                       "scan": dataclasses.asdict(settings)}
+    # Round-tripped through JSON so that it compares equal to the record read back from disk.
+    settings_record = json.loads(json.dumps({"seed": seed, "frames": frames, "num_vertices": model.num_vertices,
+                                             "scan": dataclasses.asdict(settings)}))
     todo = [n for n in names if not _finished(truth_dir, n, settings_record)]
     topology = scan_topology(model, settings.vertices) if todo else None
     lengths = {n: min(frames, DEFAULT_LENGTHS[n]) if frames else DEFAULT_LENGTHS[n] for n in todo}
