@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from autoavatar_jax.body.io import save_body_model
-from autoavatar_jax.body.model import SMPL_JOINT_NAMES, BodyModel
+from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel
 from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from autoavatar_jax.body.synthetic import synthetic_body
 from autoavatar_jax.body.uv import UVLayout, save_obj_uv
@@ -57,7 +57,7 @@ class ScanSettings:
     noise_m: float = 0.001
     fragments: tuple = (1, 3)
     fragment_distance_m: tuple = (0.15, 0.35)
-    joint_error_deg: float = 1.5
+    joint_error_deg: float = 1.0
     root_error_m: float = 0.003
 
 
@@ -131,15 +131,28 @@ def _smooth_noise(rng, shape, sigma_frames, std):
     return noise * std / max(noise.std(), 1e-12)
 
 
-def fitted_poses(rng, poses, settings: ScanSettings) -> np.ndarray:
-    """MoSh-like fits (T,75): each joint rotated by a slowly varying error of about
-    joint_error_deg, the root shifted by about root_error_m."""
+def fitted_poses(rng, poses, settings: ScanSettings, parents=SMPL_PARENTS) -> np.ndarray:
+    """MoSh-like fits (T,75): every bone's world orientation is off by a slowly varying error of
+    about joint_error_deg, the root by about root_error_m.
+
+    The error is drawn per bone in the world, not per joint angle: a fit to markers places each
+    limb segment independently, so the errors of a chain compensate instead of adding up along
+    it (independent 1.5 degree joint-angle errors would put the hands 5 cm off). Each local
+    joint rotation is then off by about sqrt(2) x joint_error_deg.
+    """
     t = len(poses)
-    rotations = np.asarray(axis_angle_to_matrix(poses[:, 3:].reshape(t, 24, 3)), np.float64)
+    local = np.asarray(axis_angle_to_matrix(poses[:, 3:].reshape(t, 24, 3)), np.float64)
+    world = [local[:, 0]]
+    for j in range(1, 24):
+        world.append(world[parents[j]] @ local[:, j])
+    world = np.stack(world, axis=1)
     error = _smooth_noise(rng, (t, 24, 3), 4.0, np.radians(settings.joint_error_deg) / np.sqrt(3))
-    perturbed = rotations @ np.asarray(axis_angle_to_matrix(error.astype(np.float32)), np.float64)
+    fitted_world = np.asarray(axis_angle_to_matrix(error.astype(np.float32)), np.float64) @ world
+    fitted_local = np.concatenate(
+        [fitted_world[:, :1], np.swapaxes(fitted_world[:, list(parents[1:])], -1, -2) @ fitted_world[:, 1:]], axis=1
+    )
     fitted = np.array(poses, np.float64)
-    fitted[:, 3:] = np.asarray(matrix_to_axis_angle(perturbed.astype(np.float32))).reshape(t, 72)
+    fitted[:, 3:] = np.asarray(matrix_to_axis_angle(fitted_local.astype(np.float32))).reshape(t, 72)
     fitted[:, :3] += _smooth_noise(rng, (t, 3), 4.0, settings.root_error_m / np.sqrt(3))
     return fitted.astype(np.float32)
 
