@@ -1,8 +1,9 @@
 """`python -m experiments.dfaust`: the DFaust experiment, from raw files to the paper's table.
 
-Stages: body model -> 4D data -> preprocessing -> training -> evaluation -> report. The body
-model stage runs today (the built-in synthetic SMPL-format body, cached under --out); the
-stages after it are announced and skipped until they exist.
+Stages: 4D data -> preprocessing -> training -> evaluation -> report. With no --data-root
+the built-in synthetic subject 90001 is generated under --out (once; a re-run reuses it);
+with --data-root a real DFaust/AMASS tree is read in place. Training, evaluation and the
+report are announced and skipped until they exist.
 """
 
 from __future__ import annotations
@@ -13,68 +14,60 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from autoavatar_jax.data import formats
+from autoavatar_jax.data.prepare import prepare_cache
+from autoavatar_jax.data.synthetic4d import SUBJECT as SYNTHETIC_SUBJECT
+from autoavatar_jax.data.synthetic4d import generate_subject
 
-PENDING_STAGES = ("4D data", "preprocessing", "training", "evaluation", "report")
+PENDING_STAGES = ("training", "evaluation", "report")
 
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(prog="python -m experiments.dfaust", description=__doc__)
-    parser.add_argument("--out", type=Path, default=Path("runs/dfaust-90001"), help="run directory")
-    parser.add_argument("--num-vertices", type=int, default=7000, help="synthetic body vertex count")
+    parser.add_argument("--data-root", type=Path, default=None,
+                        help=f"a DFaust/AMASS tree:\n{formats.LAYOUT}\n(default: the synthetic subject)")
+    parser.add_argument("--subject", type=str, default=None, help="subject id (default: 90001 or the only one)")
+    parser.add_argument("--preset", choices=("quick", "paper"), default="quick")
+    parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/dfaust-<subject>)")
+    parser.add_argument("--frames", type=int, default=None, help="cap synthetic sequences at N frames")
     return parser.parse_args(argv)
-
-
-def build_body(out: Path, num_vertices: int) -> dict:
-    """Builds (or reuses) the synthetic body under out/body and returns its summary."""
-    from autoavatar_jax.body.io import load_body_model, save_body_model
-    from autoavatar_jax.body.synthetic import everyday_poses, flipped_faces, synthetic_body
-    from autoavatar_jax.body.uv import load_obj_uv, rasterize, save_obj_uv, uv_coverage
-
-    body_dir = out / "body"
-    model_path, obj_path = body_dir / "synthetic.npz", body_dir / "synthetic.obj"
-    start = time.perf_counter()
-    if model_path.exists() and obj_path.exists():
-        model = load_body_model(model_path)
-        _, _, layout = load_obj_uv(obj_path)
-        built = False
-    else:
-        model, layout = synthetic_body(num_vertices)
-        body_dir.mkdir(parents=True, exist_ok=True)
-        save_body_model(model, model_path)
-        save_obj_uv(obj_path, np.asarray(model.v_template), np.asarray(model.faces), layout)
-        built = True
-    poses = everyday_poses()
-    flipped = np.asarray(flipped_faces(model, np.stack(list(poses.values()))))
-    coverage = {s: uv_coverage(rasterize(layout, s), model.num_vertices) for s in (64, 128, 256)}
-    vertices = np.asarray(model.v_template)
-    return {
-        "model": str(model_path),
-        "uv_template": str(obj_path),
-        "built_now": built,
-        "seconds": round(time.perf_counter() - start, 2),
-        "vertices": model.num_vertices,
-        "faces": int(model.faces.shape[0]),
-        "height_m": round(float(vertices[:, 1].max() - vertices[:, 1].min()), 3),
-        "flipped_face_fraction": {k: float(f) for k, f in zip(poses, flipped.mean(axis=1))},
-        "uv_vertex_coverage": {str(s): c["vertex_fraction"] for s, c in coverage.items()},
-    }
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    print(f"[1/6] body model: building the synthetic SMPL-format body in {args.out / 'body'}", flush=True)
-    summary = build_body(args.out, args.num_vertices)
-    worst = max(summary["flipped_face_fraction"].values())
-    print(
-        f"      {summary['vertices']} vertices, {summary['height_m']} m tall, "
-        f"worst pose flips {100 * worst:.2f}% of faces, UV vertex coverage "
-        + ", ".join(f"{100 * c:.1f}% at {s}" for s, c in summary["uv_vertex_coverage"].items())
-        + f" ({summary['seconds']} s)"
-    )
-    (args.out / "body" / "summary.json").write_text(json.dumps(summary, indent=2))
-    for number, stage in enumerate(PENDING_STAGES, start=2):
-        print(f"[{number}/6] {stage}: not implemented yet, skipped")
+    subject = args.subject or (SYNTHETIC_SUBJECT if args.data_root is None else None)
+    if subject is None:
+        subjects = formats.list_subjects(args.data_root)
+        if len(subjects) != 1:
+            raise SystemExit(f"--subject is needed: {args.data_root} holds subjects {', '.join(subjects)}")
+        subject = subjects[0]
+    out = args.out or Path("runs") / f"dfaust-{subject}"
+    timings = {}
+
+    started = time.perf_counter()
+    if args.data_root is None:
+        data_root = out / "data"
+        print(f"[1/5] 4D data: synthetic subject {subject} in {data_root}", flush=True)
+        summary = generate_subject(data_root, frames=args.frames)
+        for name, s in summary["sequences"].items():
+            print(f"      {name:22s} {s['frames']:4d} frames, soft tissue peak {s['dynamic_peak_mm']:4.1f} mm")
+    else:
+        data_root = args.data_root
+        print(f"[1/5] 4D data: reading subject {subject} from {data_root}", flush=True)
+        formats.list_sequences(data_root, subject)
+    timings["data_seconds"] = round(time.perf_counter() - started, 2)
+
+    started = time.perf_counter()
+    cache = out / f"cache-{args.preset}"
+    print(f"[2/5] preprocessing into {cache}", flush=True)
+    manifest = prepare_cache(data_root, subject, cache, preset=args.preset)
+    frames = sum(s["frames"] for s in manifest["sequences"].values())
+    print(f"      {len(manifest['sequences'])} sequences, {frames} frames")
+    timings["preprocessing_seconds"] = round(time.perf_counter() - started, 2)
+
+    for number, stage in enumerate(PENDING_STAGES, start=3):
+        print(f"[{number}/5] {stage}: not implemented yet, skipped")
+    (out / "timings.json").write_text(json.dumps(timings, indent=2))
     return 0
 
 
