@@ -1,0 +1,82 @@
+"""Articulation-aware SDF decoding: a query point reads the features of its k nearest
+observer vertices through rotation-invariant (distance, cosine) encodings, and a PointNet-like
+MLP pools them with learned soft weights into one signed distance.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+NUM_FREQUENCIES = 4
+KNN_CHUNK = 4096
+
+
+def softplus(x, beta: float = 100.0, threshold: float = 20.0):
+    """PyTorch's Softplus(beta, threshold): log(1 + exp(beta x)) / beta, linear beyond the
+    threshold."""
+    scaled = beta * x
+    return jnp.where(scaled > threshold, x, jax.nn.softplus(jnp.minimum(scaled, threshold)) / beta)
+
+
+def knn(queries, observers, k: int):
+    """Exact k nearest observers of each query. queries (P,3), observers (M,3) ->
+    indices (P,k) int32, nearest first. Evaluated in fixed chunks of queries so that the
+    (chunk, M) distance matrix, not (P, M), bounds the memory."""
+    p = queries.shape[0]
+    chunk = min(KNN_CHUNK, p)
+    pad = (-p) % chunk
+    padded = jnp.concatenate([queries, jnp.zeros((pad, 3), queries.dtype)]).reshape(-1, chunk, 3)
+    squared = jnp.sum(observers**2, axis=-1)
+
+    def nearest(block):
+        # |q|^2 is the same for every observer of a query, so it does not change the ranking.
+        distance = squared[None, :] - 2.0 * block @ observers.T
+        return jax.lax.top_k(-distance, k)[1]
+
+    indices = jax.lax.map(nearest, jax.lax.stop_gradient(padded))
+    return indices.reshape(-1, k)[:p].astype(jnp.int32)
+
+
+def fourier_encode(x):
+    """x (...,C) -> (...,C + 2 C F): the raw values and sin, cos of 2^f pi x for f < F = 4."""
+    frequencies = jnp.pi * 2.0 ** jnp.arange(NUM_FREQUENCIES)
+    angles = x[..., None] * frequencies
+    encoded = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+    return jnp.concatenate([x, encoded.reshape(x.shape[:-1] + (-1,))], axis=-1)
+
+
+def neighbour_geometry(queries, observers, normals, indices, eps: float = 1e-6):
+    """Rotation-invariant encoding of each query relative to its neighbours.
+
+    queries (P,3), observers (M,3), normals (M,3), indices (P,k) -> distance (P,k) and cosine
+    (P,k) between the vertex-to-query vector and the vertex normal; smooth in the query.
+    """
+    offset = queries[:, None, :] - observers[indices]
+    distance = jnp.sqrt(jnp.sum(offset**2, axis=-1) + eps**2)
+    cosine = jnp.sum(offset * normals[indices], axis=-1) / distance
+    return distance, cosine
+
+
+class SDFDecoder(nn.Module):
+    """(P,k,C) neighbour features, (P,k) distances and cosines -> SDF (P,).
+
+    82 -> 128 -> 128 (weight-normalised, Softplus beta=100) per neighbour, a linear pooling
+    logit softmaxed over the k neighbours, the weighted average, then 128 -> 128 -> 1.
+    """
+
+    hidden: int = 128
+    feature_channels: int = 64
+
+    @nn.compact
+    def __call__(self, features, distance, cosine):
+        geometry = fourier_encode(jnp.stack([cosine, distance], axis=-1))
+        x = jnp.concatenate([geometry, features[..., : self.feature_channels]], axis=-1)
+        x = softplus(nn.WeightNorm(nn.Dense(self.hidden))(x))
+        x = softplus(nn.WeightNorm(nn.Dense(self.hidden))(x))
+        logits = nn.Dense(1)(x)[..., 0]
+        weights = jax.nn.softmax(logits, axis=-1)
+        pooled = jnp.einsum("...k,...kc->...c", weights, x)
+        pooled = softplus(nn.WeightNorm(nn.Dense(self.hidden))(pooled))
+        return nn.Dense(1)(pooled)[..., 0]
