@@ -345,3 +345,19 @@ def sample_batch(key, cache: DeviceCache, counts: PointCounts, batch_size: int) 
     """`batch_size` independent windows: every Window field gains a leading (batch_size,) axis."""
     keys = jax.random.split(key, batch_size)
     return jax.vmap(sample_window, in_axes=(0, None, None))(keys, cache, counts)
+
+
+def with_rollout(cache: DeviceCache, rollout: int) -> DeviceCache:
+    """The same device arrays with windows of `rollout` predicted frames (no copy): the window
+    starts are recomputed from the cache's ranges; ranges too short for them hold none."""
+    _check_window_sizes(cache.history, rollout)
+    length = cache.history + rollout
+    offsets = np.cumsum([0] + [stop - start for _, start, stop in cache.ranges])
+    starts = [offset + np.arange(max(stop - start - length + 1, 0))
+              for offset, (_, start, stop) in zip(offsets, cache.ranges)]  # fmt: skip
+    window_starts = np.concatenate(starts).astype(np.int32)
+    if window_starts.size == 0:
+        raise ValueError(f"no range of the cache holds a window of {length} frames")
+    return dataclasses.replace(
+        cache, rollout=rollout, window_starts=jax.device_put(window_starts, cache.window_starts.sharding)
+    )

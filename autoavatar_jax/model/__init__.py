@@ -1,0 +1,1 @@
+"""Networks of AutoAvatar: pose compressors, UV UNet, signed-height encoding and SDF decoder."""

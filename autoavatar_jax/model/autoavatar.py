@@ -1,0 +1,202 @@
+"""The dynamics model: a history of signed heights and poses -> per-vertex features -> an SDF.
+
+`AutoAvatar` is one flax module whose configuration selects the paper's method or one of its
+non-autoregressive baselines, so all four share every line of code:
+
+  ours        heights (2 compressed differences + the scaled latest) + L(p_{t+1}) + T L(dp)
+  pose        L(p_{t+1}) only
+  pose_dpose  L(p_{t+1}) + T L(dp), no heights
+  pose_tcn    a temporal conv net over the last 16 localised poses -> 64 channels
+
+Constant body data (skinning, UV tables, observers) travel as a `BodyContext` pytree argument,
+never inside the parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from autoavatar_jax.body.model import BodyModel, lbs, vertex_normals
+from autoavatar_jax.body.observers import extremity_mask, farthest_point_observers, joint_association
+from autoavatar_jax.body.uv import UVLayout, UVRaster, from_uv, rasterize, to_uv
+from autoavatar_jax.model import features as F
+from autoavatar_jax.model.decoder import SDFDecoder, knn, neighbour_geometry
+from autoavatar_jax.model.unet import PoseCompressor, UNet
+
+METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
+PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """method; uv_resolution S (divisible by 16); history T; feature channels C; k neighbours;
+    compressed pose channels; tcn_window poses for pose_tcn; the height range."""
+
+    method: str = "ours"
+    uv_resolution: int = 256
+    history: int = 3
+    feature_channels: int = 64
+    neighbours: int = 20
+    compressed_channels: int = 32
+    tcn_window: int = 16
+    h_min: float = -0.02
+    h_max: float = 0.08
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; valid methods: {', '.join(METHODS)}")
+        if self.uv_resolution % 16 or self.uv_resolution < 16:
+            raise ValueError(
+                f"uv_resolution must be a positive multiple of 16 (the UNet halves it 4 times), got {self.uv_resolution}"
+            )
+        if self.history < 2:
+            raise ValueError(f"history must be at least 2 frames, got {self.history}")
+
+    @property
+    def uses_heights(self) -> bool:
+        return self.method == "ours"
+
+    @property
+    def pose_frames(self) -> int:
+        """How many consecutive poses one prediction reads: T+1, or the TCN's window."""
+        return self.tcn_window if self.method == "pose_tcn" else self.history + 1
+
+    @property
+    def unet_channels(self) -> int:
+        c = self.compressed_channels
+        return {
+            "ours": self.history + c * (self.history + 1),
+            "pose": c,
+            "pose_dpose": c * (self.history + 1),
+            "pose_tcn": self.feature_channels,
+        }[self.method]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class BodyContext:
+    """The body's constants: the model, its UV raster, observer indices (M,), the 1-ring
+    association (J,J-1) and the head/hands/feet mask (N,)."""
+
+    body: BodyModel
+    raster: UVRaster
+    observers: jax.Array
+    association: jax.Array
+    extremity: jax.Array
+
+
+def build_context(body: BodyModel, layout: UVLayout, config: ModelConfig, observers=None) -> BodyContext:
+    """Rasterises the layout at the config's resolution and picks the observers."""
+    if layout.num_vertices != body.num_vertices:
+        raise ValueError(
+            f"the UV layout covers {layout.num_vertices} vertices, the body model has {body.num_vertices}"
+        )
+    if observers is None:
+        observers = farthest_point_observers(np.asarray(body.v_template))
+    return BodyContext(
+        body=body,
+        raster=rasterize(layout, config.uv_resolution),
+        observers=jnp.asarray(observers, jnp.int32),
+        association=jnp.asarray(joint_association(body.parents)),
+        extremity=jnp.asarray(extremity_mask(np.asarray(body.lbs_weights))),
+    )
+
+
+class PoseTCN(nn.Module):
+    """A causal temporal conv net over per-vertex localised poses: (N,16,92) -> (N,C).
+    Kernel-2 convolutions dilated 1, 2, 4, 8 shrink 16 frames to exactly one."""
+
+    channels: int = 64
+
+    @nn.compact
+    def __call__(self, x):
+        for dilation in (1, 2, 4, 8):
+            x = nn.Conv(self.channels, (2,), kernel_dilation=(dilation,), padding="VALID")(x)
+            x = nn.leaky_relu(x, 0.2)
+        return nn.Dense(self.channels)(x[:, -1])
+
+
+class AutoAvatar(nn.Module):
+    config: ModelConfig
+
+    def setup(self):
+        c = self.config
+        if c.method == "pose_tcn":
+            self.tcn = PoseTCN(c.feature_channels)
+        else:
+            self.pose_compressor = PoseCompressor(92, c.compressed_channels)
+            if c.method != "pose":
+                self.derivative_compressor = PoseCompressor(98, c.compressed_channels)
+        self.unet = UNet(c.unet_channels, c.feature_channels)
+        self.decoder = SDFDecoder(feature_channels=c.feature_channels)
+
+    def encode(self, context: BodyContext, heights, poses):
+        """Per-vertex dynamic features Z (N,C) of the next frame.
+
+        heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
+        poses (config.pose_frames,75), the last one being the frame to predict.
+        """
+        c = self.config
+        raster, weights, association = context.raster, context.body.lbs_weights, context.association
+        if poses.shape[0] != c.pose_frames:
+            raise ValueError(f"{c.method} reads {c.pose_frames} poses per prediction, got {poses.shape[0]}")
+        if c.method == "pose_tcn":
+            localized = F.pose_features(poses, weights, association)
+            maps = to_uv(raster, self.tcn(jnp.moveaxis(localized, 0, 1)))
+        else:
+            maps = [self.pose_compressor(to_uv(raster, F.pose_features(poses[-1], weights, association)))]
+            if c.method != "pose":
+                derivatives = F.derivative_features(poses[:-1], poses[1:], weights, association)
+                maps += list(self.derivative_compressor(to_uv(raster, derivatives)))
+            if c.uses_heights:
+                maps.insert(0, to_uv(raster, F.height_features(heights)))
+            maps = jnp.concatenate(maps, axis=-1)
+        return from_uv(raster, self.unet(maps))
+
+    def decode(self, neighbour_features, distance, cosine):
+        """SDF (P,) from (P,k,C) neighbour features and (P,k) distances and cosines."""
+        return self.decoder(neighbour_features, distance, cosine)
+
+    def __call__(self, context: BodyContext, heights, poses, queries):
+        """Initialisation entry: the SDF (P,) of the next frame at world queries (P,3)."""
+        features = self.encode(context, heights, poses)
+        return frame_sdf(lambda *a: self.decode(*a), context, features, poses[-1], self.config)(queries)
+
+
+def posed_observers(context: BodyContext, pose):
+    """The observers of a posed frame in its root frame: positions (M,3), normals (M,3); and
+    all posed vertices (N,3) with normals (N,3) in the world, for the height encoding."""
+    posed = lbs(context.body, pose)
+    normals = vertex_normals(posed.vertices, context.body.faces)
+    observers = F.to_root_frame(posed.vertices[context.observers], posed.joint_frames)
+    observer_normals = F.rotate_to_root_frame(normals[context.observers], posed.joint_frames)
+    return observers, observer_normals, posed, normals
+
+
+def frame_sdf(decode, context: BodyContext, features, pose, config: ModelConfig):
+    """The SDF of one frame as a function of world points (P,3) -> (P,).
+
+    decode(neighbour_features, distance, cosine) -> (P,); features (N,C) from `encode`;
+    pose (75,) the frame's pose, which places the observers.
+    """
+    observers, observer_normals, posed, _ = posed_observers(context, pose)
+    observer_features = features[context.observers]
+
+    def sdf(points):
+        local = F.to_root_frame(points, posed.joint_frames)
+        indices = knn(local, observers, config.neighbours)
+        distance, cosine = neighbour_geometry(local, observers, observer_normals, indices)
+        return decode(observer_features[indices], distance, cosine)
+
+    return sdf
+
+
+def freeze_extremities(features, reference, mask):
+    """Holds head, hands and feet at a reference frame's features: features, reference (N,C),
+    mask (N,) in [0,1] (1 = frozen)."""
+    return mask[:, None] * reference + (1.0 - mask[:, None]) * features
