@@ -70,6 +70,7 @@ class TrainConfig:
     checkpoint_every: int = 100
     log_every: int = 10
     seed: int = 0
+    body_prior: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -77,7 +78,8 @@ class TrainConfig:
         self.model_config()
 
     def model_config(self) -> ModelConfig:
-        return ModelConfig(method=self.method, uv_resolution=self.uv_resolution, history=self.history)
+        return ModelConfig(method=self.method, uv_resolution=self.uv_resolution, history=self.history,
+                           body_prior=self.body_prior)
 
     @property
     def total_steps(self) -> int:
@@ -89,7 +91,7 @@ class TrainConfig:
 
 PRESETS = {
     # Sized for a 2-core CPU: minutes per method.
-    "quick": TrainConfig(preset="quick"),
+    "quick": TrainConfig(preset="quick", body_prior=True),
     # The paper's numbers (Sec. 3.4 and REFERENCE): a GPU job.
     "paper": TrainConfig(
         preset="paper", uv_resolution=256, stage1_steps=90000, stage2_steps=7500,

@@ -35,7 +35,12 @@ PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """method; uv_resolution S (divisible by 16); history T; feature channels C; k neighbours;
-    compressed pose channels; tcn_window poses for pose_tcn; the height range."""
+    compressed pose channels; tcn_window poses for pose_tcn; the height range.
+
+    body_prior adds the posed body's own signed distance (the neighbours' tangent-plane
+    distances, blended over prior_width metres) to the decoder's output, so the network starts
+    from the body and learns the residual: an addition to the paper that makes short CPU runs
+    converge; off reproduces the paper's decoder exactly."""
 
     method: str = "ours"
     uv_resolution: int = 256
@@ -46,6 +51,8 @@ class ModelConfig:
     tcn_window: int = 16
     h_min: float = -0.02
     h_max: float = 0.08
+    body_prior: bool = False
+    prior_width: float = 0.02
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -133,7 +140,7 @@ class AutoAvatar(nn.Module):
             if c.method != "pose":
                 self.derivative_compressor = PoseCompressor(98, c.compressed_channels)
         self.unet = UNet(c.unet_channels, c.feature_channels)
-        self.decoder = SDFDecoder(feature_channels=c.feature_channels)
+        self.decoder = SDFDecoder(feature_channels=c.feature_channels, zero_output=c.body_prior)
 
     def encode(self, context: BodyContext, heights, poses):
         """Per-vertex dynamic features Z (N,C) of the next frame.
@@ -160,7 +167,10 @@ class AutoAvatar(nn.Module):
 
     def decode(self, neighbour_features, distance, cosine):
         """SDF (P,) from (P,k,C) neighbour features and (P,k) distances and cosines."""
-        return self.decoder(neighbour_features, distance, cosine)
+        sdf = self.decoder(neighbour_features, distance, cosine)
+        if self.config.body_prior:
+            sdf = sdf + body_distance(distance, cosine, self.config.prior_width)
+        return sdf
 
     def __call__(self, context: BodyContext, heights, poses, queries):
         """Initialisation entry: the SDF (P,) of the next frame at world queries (P,3)."""
@@ -194,6 +204,13 @@ def frame_sdf(decode, context: BodyContext, features, pose, config: ModelConfig)
         return decode(observer_features[indices], distance, cosine)
 
     return sdf
+
+
+def body_distance(distance, cosine, width: float):
+    """An approximate signed distance to the posed body from (P,k) neighbour distances and
+    cosines: the neighbours' tangent-plane distances d c, blended by softmax(-d^2 / width^2)."""
+    weights = jax.nn.softmax(-((distance - distance[..., :1]) ** 2) / width**2, axis=-1)
+    return jnp.sum(weights * distance * cosine, axis=-1)
 
 
 def freeze_extremities(features, reference, mask):

@@ -68,6 +68,8 @@ class SDFDecoder(nn.Module):
 
     hidden: int = 128
     feature_channels: int = 64
+    # A residual on top of a prior starts at exactly zero, so training starts from the prior.
+    zero_output: bool = False
 
     @nn.compact
     def __call__(self, features, distance, cosine):
@@ -79,4 +81,5 @@ class SDFDecoder(nn.Module):
         weights = jax.nn.softmax(logits, axis=-1)
         pooled = jnp.einsum("...k,...kc->...c", weights, x)
         pooled = softplus(nn.WeightNorm(nn.Dense(self.hidden))(pooled))
-        return nn.Dense(1)(pooled)[..., 0]
+        init = nn.initializers.zeros if self.zero_output else nn.initializers.lecun_normal()
+        return nn.Dense(1, kernel_init=init)(pooled)[..., 0]
