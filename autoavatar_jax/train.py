@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -188,9 +189,11 @@ def rollout_loss(params, context: BodyContext, window, config: TrainConfig, roll
     return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 
 
+@functools.lru_cache(maxsize=16)
 def make_train_step(config: TrainConfig, stage: int):
     """The jitted update for stage 1 (rollout 1) or 2 (config.rollout):
-    (state, cache, context) -> (state, metrics). Draws its window on the device."""
+    (state, cache, context) -> (state, metrics). Draws its window on the device. Memoised, so
+    repeated runs of one configuration in a process compile once."""
     rollout = 1 if stage == 1 else config.rollout
     counts = PointCounts(*(config.stage1_points if stage == 1 else config.stage2_points))
     optimizer = make_optimizer(config)
@@ -325,9 +328,10 @@ def _rewind_metrics(path: Path, step: int) -> None:
 
 
 def train(cache_dir, run_dir, config: TrainConfig, resume: bool = False, show_progress: bool = True,
-          data: TrainingData | None = None) -> TrainState:
+          data: TrainingData | None = None, max_steps: int | None = None) -> TrainState:
     """Trains (or resumes) a run; returns the final state. Writes RUN/config.json,
-    RUN/metrics.jsonl and RUN/checkpoints/."""
+    RUN/metrics.jsonl and RUN/checkpoints/. `max_steps` stops this call after that many steps
+    (checkpointing where it stops), for time-sliced training."""
     run_dir = Path(run_dir)
     data = load_training_data(cache_dir, config) if data is None else data
     record = _run_record(config, cache_dir, data.body_sha256)
@@ -342,14 +346,20 @@ def train(cache_dir, run_dir, config: TrainConfig, resume: bool = False, show_pr
         state = checkpoints.restore(state)
     _rewind_metrics(metrics_path, int(state.step))
     steps = {stage: make_train_step(config, stage) for stage in (1, 2)}
+    # Committing every input to one device up front: jit keys its executables on whether
+    # arguments are committed, and step outputs are, so uncommitted first inputs would cost a
+    # second compilation of each stage.
+    device = jax.devices()[0]
+    state, context, caches = jax.device_put((state, data.context, data.caches), device)
 
     start = int(state.step)
+    stop = config.total_steps if max_steps is None else min(config.total_steps, start + max_steps)
     started = time.perf_counter()
     with tqdm(total=config.total_steps, initial=start, desc=f"train {config.method}", unit="step",
               disable=not show_progress) as bar, metrics_path.open("a") as log:
-        for step in range(start, config.total_steps):
+        for step in range(start, stop):
             stage = 1 if step < config.stage1_steps else 2
-            state, metrics = steps[stage](state, data.caches[stage], data.context)
+            state, metrics = steps[stage](state, caches[stage], context)
             done = step + 1
             if done % config.log_every == 0 or done == config.total_steps:
                 values = {k: float(v) for k, v in jax.device_get(metrics).items()}
