@@ -393,11 +393,16 @@ def main(argv=None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
-    config = preset_config(
-        args.preset, method=args.method, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
-        uv_resolution=args.uv_resolution, seed=args.seed, differentiable_rollout=args.differentiable_rollout or None,
-    )
-    state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet)
+    try:
+        config = preset_config(
+            args.preset, method=args.method, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
+            uv_resolution=args.uv_resolution, seed=args.seed,
+            differentiable_rollout=args.differentiable_rollout or None,
+        )
+        state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     print(f"trained {config.method} to step {int(state.step)} ({int(state.nonfinite)} non-finite steps skipped)")
     return 0
 

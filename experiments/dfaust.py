@@ -35,6 +35,15 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+def run(args) -> int:
+    """Runs every stage for parsed arguments; returns the exit status."""
     subject = args.subject or (SYNTHETIC_SUBJECT if args.data_root is None else None)
     if subject is None:
         subjects = formats.list_subjects(args.data_root)

@@ -702,10 +702,14 @@ def main(argv=None) -> int:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     started = time.perf_counter()
-    manifest = prepare_cache(
-        args.data_root, args.subject, args.out, preset=args.preset, split_like=args.split_like,
-        show_progress=not args.quiet, force=args.force,
-    )  # fmt: skip
+    try:
+        manifest = prepare_cache(
+            args.data_root, args.subject, args.out, preset=args.preset, split_like=args.split_like,
+            show_progress=not args.quiet, force=args.force,
+        )  # fmt: skip
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     for name, info in manifest["sequences"].items():
         s = info["stats"]
         print(

@@ -279,8 +279,12 @@ def main(argv=None) -> int:
     parser.add_argument("--num-vertices", type=int, default=7000, help="body template vertex count")
     args = parser.parse_args(argv)
     sequences = args.sequences.split(",") if args.sequences else None
-    body = synthetic_body(args.num_vertices)
-    summary = generate_subject(args.out, seed=args.seed, frames=args.frames, sequences=sequences, body=body)
+    try:
+        body = synthetic_body(args.num_vertices)
+        summary = generate_subject(args.out, seed=args.seed, frames=args.frames, sequences=sequences, body=body)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     for name, s in summary["sequences"].items():
         print(f"{name:22s} {s['frames']:4d} frames  soft tissue peak {s['dynamic_peak_mm']:5.1f} mm  rms {s['dynamic_rms_mm']:4.1f} mm")
     print(f"wrote {args.out} in {summary['seconds']} s")
