@@ -17,7 +17,6 @@ import argparse
 import dataclasses
 import functools
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -289,9 +288,8 @@ class Checkpoints:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    with formats.atomic_path(path) as temporary, open(temporary, "w") as f:
+        f.write(text)
 
 
 def _run_record(config: TrainConfig, cache_dir, body_sha256: str) -> dict:

@@ -72,7 +72,7 @@ def _gender(value, source: str) -> str:
 
 
 @contextlib.contextmanager
-def _atomic_path(path):
+def atomic_path(path):
     """Yields a temporary path next to `path`; moves it onto `path` once the block succeeds."""
     path = os.path.abspath(os.fspath(path))
     directory = os.path.dirname(path)
@@ -222,7 +222,7 @@ def write_amass_npz(path, poses156, trans, betas, gender, framerate=60.0, dmpls=
         raise ValueError(f"framerate must be positive, got {framerate}")
     for key, array in (("poses156", poses), ("trans", trans), ("betas", betas), ("dmpls", dmpls)):
         _check_finite(array, key, os.fspath(path))
-    with _atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(
             f,
             poses=poses,
@@ -284,7 +284,7 @@ def write_shape_npz(path, betas, gender) -> None:
     if betas.ndim != 1:
         raise ValueError(f"betas must have shape (B,), got {betas.shape}")
     _check_finite(betas, "betas", os.fspath(path))
-    with _atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, betas=betas, gender=np.array(_gender(gender, "gender")))
 
 
@@ -379,7 +379,7 @@ def write_scan(path, vertices, faces) -> None:
         raise ValueError(f"{path}: faces index vertices outside [0, {len(vertices)})")
     _check_finite(vertices, "vertices", path)
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-    with _atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         mesh.export(tmp, file_type="ply", encoding="binary")
 
 
@@ -400,7 +400,7 @@ def write_registrations(path, registrations: Mapping[str, np.ndarray], faces) ->
                 f"{path}: registration '{key}' must have shape (N,3,T), got {array.shape}"
             )
         arrays[key] = array if array.dtype.kind == "f" else array.astype(np.float64)
-    with _atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for key, array in arrays.items():
                 f.create_dataset(key, data=array)

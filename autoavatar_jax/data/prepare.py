@@ -57,7 +57,7 @@ import autoavatar_jax
 from autoavatar_jax.body.io import bake_betas, load_body_model
 from autoavatar_jax.body.model import BodyModel, lbs, vertex_normals
 from autoavatar_jax.data import formats
-from autoavatar_jax.data.formats import _atomic_path
+from autoavatar_jax.data.formats import atomic_path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -323,7 +323,7 @@ def _prepare_scan(data_root, sequence, t, body_vertices, body_normals, settings)
 
 
 def _write_json(path, record) -> None:
-    with _atomic_path(path) as tmp, open(tmp, "w") as f:
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
         json.dump(record, f, indent=1)
 
 
@@ -333,12 +333,12 @@ def _read_json(path):
 
 
 def _write_npy(path, array) -> None:
-    with _atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.save(f, array)
 
 
 def _write_npz(path, arrays) -> None:
-    with _atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **arrays)
 
 

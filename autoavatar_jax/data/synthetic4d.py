@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -158,10 +157,8 @@ def fitted_poses(rng, poses, settings: ScanSettings, parents=SMPL_PARENTS) -> np
 
 
 def _write_npz_atomic(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp.npz")
-    np.savez(temporary, **arrays)
-    os.replace(temporary, path)
+    with formats.atomic_path(path) as temporary, open(temporary, "wb") as f:
+        np.savez(f, **arrays)
 
 
 def _sequence_stream(seed: int, name: str) -> np.random.Generator:
