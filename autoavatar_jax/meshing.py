@@ -1,0 +1,253 @@
+"""Triangle meshes of signed distance functions: coarse-to-fine grid evaluation + marching cubes.
+
+AutoAvatar's evaluation meshes every predicted SDF frame (negative inside) with marching cubes
+at 256^3 over the SMPL box +- 0.1 m. Evaluated densely that is 257^3 ~ 17M network queries a
+frame, almost all far from the surface, where only the sign matters. `mesh_sdf` starts from a
+coarse grid (`start_resolution` cells on the longest axis) and at each finer level subdivides
+only the cells that may contain the level set, evaluating the SDF once at each corner of the
+active cells. Grid points never evaluated get a value of the right sign, interpolated from the
+coarser level and pushed at least a voxel away from the level, so on every cell the surface
+crosses marching cubes sees the values a dense evaluation gives: the mesh equals `dense_mesh`'s.
+
+Conventions: a `GridSpec` is isotropic; grid point (i,j,k) lies at origin + voxel * (i,j,k) and
+value volumes are indexed [i,j,k] (x,y,z). With L refinement levels, level l (0 coarsest, L the
+final grid) has a stride of 2**(L-l) final-grid points and its cells are indexed in its own units.
+The SDF is called as sdf(sdf_args, points) with points (chunk,3) float32 and returns (chunk,); it
+must be pointwise (each value depends on its own point only), as chunking and padding assume.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from typing import Callable, NamedTuple
+
+import jax
+import numpy as np
+from skimage.measure import marching_cubes
+
+# Cell corner offsets (8,3) and the 3x3x3 lattice of a cell's 8 children (27,3), in the units of
+# the child level.
+_CORNERS = np.array(list(itertools.product((0, 1), repeat=3)), np.int64)
+_CHILD_LATTICE = np.array(list(itertools.product((0, 1, 2), repeat=3)), np.int64)
+
+
+class GridSpec(NamedTuple):
+    """An isotropic grid: origin (3,) world position of point (0,0,0); voxel, the cell edge
+    length (m); shape, the number of grid points per axis (cells + 1)."""
+
+    origin: np.ndarray
+    voxel: float
+    shape: tuple[int, int, int]
+
+
+class MeshResult(NamedTuple):
+    """vertices (V,3) float32 world positions; faces (F,3) int32, counter-clockwise seen from
+    outside (normals toward increasing SDF); queries, the SDF evaluations made (padding not
+    counted); dense_queries, the evaluations a dense pass over the same grid makes."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    queries: int
+    dense_queries: int
+
+
+def _num_levels(cells: int, start_resolution: int, name: str) -> int:
+    """Refinement levels L such that cells == start_resolution * 2**L, or a ValueError."""
+    if start_resolution < 2:
+        raise ValueError(f"start_resolution must be >= 2, got {start_resolution}")
+    if cells < start_resolution:
+        raise ValueError(f"{name} ({cells} cells on the longest axis) must be >= start_resolution ({start_resolution})")
+    levels = int(round(np.log2(cells / start_resolution)))
+    if start_resolution * 2**levels != cells:
+        raise ValueError(
+            f"{name} ({cells} cells on the longest axis) must be start_resolution ({start_resolution}) "
+            "times a power of two"
+        )
+    return levels
+
+
+def grid_for_box(lower, upper, resolution: int, margin: float = 0.1, start_resolution: int = 16) -> GridSpec:
+    """The grid `mesh_sdf` refines from `start_resolution`, covering a box plus a margin.
+
+    lower, upper (3,): box corners. The box is enlarged by `margin` on every side; the longest
+    axis gets exactly `resolution` cells, so voxel = (longest side + 2 margin) / resolution.
+    Every axis's cell count is rounded up to a multiple of 2**L, where resolution =
+    start_resolution * 2**L (a power of two is required), by growing the box symmetrically about
+    its centre; the grid therefore covers [lower - margin, upper + margin] and shape = cells + 1.
+    """
+    lower = np.asarray(lower, np.float64)
+    upper = np.asarray(upper, np.float64)
+    if lower.shape != (3,) or upper.shape != (3,):
+        raise ValueError(f"lower and upper must have shape (3,), got {lower.shape} and {upper.shape}")
+    if not np.all(lower < upper):
+        raise ValueError(f"lower must be < upper on every axis, got lower={lower}, upper={upper}")
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    step = 2 ** _num_levels(resolution, start_resolution, "resolution")
+    lo, hi = lower - margin, upper + margin
+    voxel = float((hi - lo).max() / resolution)
+    # The tolerance keeps the longest axis at `resolution` despite the rounding of the division.
+    cells = np.ceil((hi - lo) / voxel - 1e-9).astype(np.int64)
+    cells = -(-cells // step) * step
+    origin = (lo + hi) / 2 - cells * voxel / 2
+    return GridSpec(origin, voxel, tuple(int(c) + 1 for c in cells))
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted(sdf: Callable) -> Callable:
+    # One compiled function per SDF callable, since every chunk of every frame has the same
+    # shapes. lru_cache hashes bound methods by function and instance, so they hit too (a
+    # WeakKeyDictionary would drop them at once), and its bound limits the closures kept alive.
+    return jax.jit(lambda args, pts: sdf(args, pts))
+
+
+def _evaluate(sdf, sdf_args, grid: GridSpec, ids: np.ndarray, chunk: int) -> np.ndarray:
+    """ids (P,) int64 flat grid point indices -> (P,) float32 SDF values, in chunks of `chunk`."""
+    if ids.size == 0:
+        return np.empty(0, np.float32)
+    fn = _jitted(sdf)
+    num_chunks = -(-ids.size // chunk)
+    # Padding with a real grid point keeps the shape fixed and the SDF finite.
+    padded = np.full(num_chunks * chunk, ids[0], np.int64)
+    padded[: ids.size] = ids
+    outputs = []
+    for c in range(num_chunks):
+        index = np.stack(np.unravel_index(padded[c * chunk : (c + 1) * chunk], grid.shape), axis=-1)
+        points = (grid.origin + index * grid.voxel).astype(np.float32)
+        out = fn(sdf_args, points)
+        if c == 0 and getattr(out, "shape", None) != (chunk,):
+            shape = getattr(out, "shape", type(out).__name__)
+            raise ValueError(f"sdf must return shape (chunk,) = ({chunk},) for points ({chunk}, 3), got {shape}")
+        outputs.append(out)  # left on the device so the next chunk's dispatch overlaps this one
+    values = np.concatenate([np.asarray(o, np.float32) for o in outputs])[: ids.size]
+    bad = ~np.isfinite(values)
+    if bad.any():
+        raise ValueError(
+            f"sdf returned non-finite values at {int(bad.sum())} of {ids.size} points "
+            f"({int(np.isnan(values).sum())} NaN, {int(np.isinf(values).sum())} inf)"
+        )
+    return values
+
+
+def _check_grid(grid: GridSpec, chunk: int) -> None:
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if len(grid.shape) != 3 or min(grid.shape) < 2:
+        raise ValueError(f"grid.shape must be 3 point counts >= 2, got {grid.shape}")
+    if not grid.voxel > 0:
+        raise ValueError(f"grid.voxel must be > 0, got {grid.voxel}")
+
+
+def _extract(values: np.ndarray, grid: GridSpec, level: float, queries: int) -> MeshResult:
+    """values (X,Y,Z) on the grid -> MeshResult; empty when no value is on each side of level."""
+    dense_queries = int(np.prod(grid.shape))
+    if not values.min() < level < values.max():
+        return MeshResult(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), queries, dense_queries)
+    verts, faces, _, _ = marching_cubes(values, level, spacing=(grid.voxel,) * 3, allow_degenerate=False)
+    vertices = (verts + np.asarray(grid.origin, np.float64)).astype(np.float32)
+    # scikit-image's winding already puts the normals up the gradient, out of a negative inside.
+    return MeshResult(vertices, np.ascontiguousarray(faces, np.int32), queries, dense_queries)
+
+
+def dense_mesh(sdf, sdf_args, grid: GridSpec, chunk: int = 32768, level: float = 0.0) -> MeshResult:
+    """The reference: evaluates the SDF at all prod(grid.shape) points, then marching cubes.
+
+    sdf(sdf_args, points (P,3)) -> (P,), a pure JAX function; sdf_args any pytree of arrays.
+    Returns vertices (V,3) float32 and faces (F,3) int32 (empty, with queries still counted, when
+    the grid has no value on each side of `level`).
+    """
+    _check_grid(grid, chunk)
+    ids = np.arange(int(np.prod(grid.shape)), dtype=np.int64)
+    values = _evaluate(sdf, sdf_args, grid, ids, chunk).reshape(grid.shape)
+    return _extract(values, grid, level, ids.size)
+
+
+def _upsample_fill(values: np.ndarray, known: np.ndarray) -> None:
+    """Fills, in place, the points of a level's grid that were not evaluated.
+
+    values, known (X,Y,Z): the level's grid (views into the final arrays), whose even points
+    hold the coarser level. Unknown points get the trilinear interpolation of the coarser level,
+    one axis at a time (midpoints of edges, then of faces, then of cells).
+    """
+    upsampled = values.copy()
+    upsampled[1::2, ::2, ::2] = 0.5 * (upsampled[:-1:2, ::2, ::2] + upsampled[2::2, ::2, ::2])
+    upsampled[:, 1::2, ::2] = 0.5 * (upsampled[:, :-1:2, ::2] + upsampled[:, 2::2, ::2])
+    upsampled[:, :, 1::2] = 0.5 * (upsampled[:, :, :-1:2] + upsampled[:, :, 2::2])
+    values[~known] = upsampled[~known]
+
+
+def mesh_sdf(
+    sdf,
+    sdf_args,
+    grid: GridSpec,
+    start_resolution: int = 16,
+    chunk: int = 32768,
+    level: float = 0.0,
+    lipschitz: float = 1.0,
+) -> MeshResult:
+    """Marching cubes of the `level` set of an SDF, evaluated coarse to fine; equals `dense_mesh`.
+
+    sdf(sdf_args, points (P,3)) -> (P,), a pure JAX function (negative inside); sdf_args any
+    pytree of arrays (new values of the same shapes reuse the compiled function). grid: its
+    longest axis must have start_resolution * 2**L cells and every axis a multiple of 2**L (what
+    `grid_for_box` builds). A cell of diagonal D is refined into its 8 children unless it cannot
+    hold the level set: it stays active when every corner has |sdf - level| <= D * lipschitz and
+    the nearest one <= D/2 * lipschitz, or when its corners change sign. This is exact (the mesh
+    equals `dense_mesh`'s) for an SDF whose Lipschitz constant is at most `lipschitz` (1 for a
+    true distance; raise it for a learnt SDF whose gradient norm exceeds 1).
+    Returns vertices (V,3) float32 and faces (F,3) int32 (empty, with queries still counted,
+    when the grid has no value on each side of `level`).
+    """
+    _check_grid(grid, chunk)
+    if not lipschitz > 0:
+        raise ValueError(f"lipschitz must be > 0, got {lipschitz}")
+    shape = tuple(int(n) for n in grid.shape)
+    cells = np.array(shape) - 1
+    levels = _num_levels(int(cells.max()), start_resolution, "grid resolution")
+    if np.any(cells % 2**levels):
+        raise ValueError(
+            f"grid cells per axis {tuple(cells)} must be multiples of 2**{levels} to refine from "
+            f"start_resolution={start_resolution}; build the grid with grid_for_box(..., start_resolution=...)"
+        )
+    strides = np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+    values = np.zeros(shape, np.float32)
+    known = np.zeros(shape, bool)
+    flat_values, flat_known = values.reshape(-1), known.reshape(-1)
+
+    stride = 2**levels
+    coarse = np.stack(np.meshgrid(*[np.arange(0, n, stride) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    ids = coarse @ strides
+    flat_values[ids] = _evaluate(sdf, sdf_args, grid, ids, chunk)
+    flat_known[ids] = True
+    active = np.stack(np.meshgrid(*[np.arange(c) for c in cells // stride], indexing="ij"), -1).reshape(-1, 3)
+
+    for depth in range(levels):
+        stride = 2 ** (levels - depth)
+        base = (active * stride) @ strides  # (M,) flat index of each active cell's first corner
+        corner = flat_values[base[:, None] + (_CORNERS * stride) @ strides] - level  # (M,8)
+        # With d = |sdf - level| at the corners and D the diagonal, a cell holding a point of the
+        # level set has it within D of every corner and within D/2 of the nearest one (the
+        # point lies in that corner's octant), so d <= lipschitz * distance bounds both.
+        reach = np.sqrt(3.0) * stride * grid.voxel * lipschitz
+        near = (np.abs(corner).max(axis=1) <= reach) & (np.abs(corner).min(axis=1) <= reach / 2)
+        # A sign change between corners proves a crossing whatever the Lipschitz bound.
+        crossing = (corner < 0).any(axis=1) & (corner > 0).any(axis=1)
+        parents = active[near | crossing]
+        active = (2 * parents[:, None, :] + _CORNERS).reshape(-1, 3)
+
+        child = stride // 2
+        lattice = (parents * stride) @ strides
+        wanted = np.zeros(flat_known.size, bool)
+        wanted[(lattice[:, None] + (_CHILD_LATTICE * child) @ strides).reshape(-1)] = True
+        ids = np.flatnonzero(wanted & ~flat_known)
+        flat_values[ids] = _evaluate(sdf, sdf_args, grid, ids, chunk)
+        flat_known[ids] = True
+        view = (slice(None, None, child),) * 3
+        _upsample_fill(values[view], known[view])
+
+    # Interpolated values only carry a sign; keeping them a voxel from the level stops marching
+    # cubes from ever placing a vertex near them.
+    offset = values[~known] - level
+    values[~known] = level + np.copysign(np.maximum(np.abs(offset), grid.voxel), offset)
+    return _extract(values, grid, level, int(flat_known.sum()))
