@@ -43,10 +43,9 @@ from autoavatar_jax.model.autoavatar import (
     BodyContext,
     ModelConfig,
     build_context,
+    encode_heights,
     frame_sdf,
-    posed_observers,
 )
-from autoavatar_jax.model.heights import signed_heights
 from autoavatar_jax.model.losses import igr_loss
 
 
@@ -70,6 +69,8 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 0
     body_prior: bool = False
+    neighbours: int = 20
+    decoder_hidden: int = 128
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -78,7 +79,8 @@ class TrainConfig:
 
     def model_config(self) -> ModelConfig:
         return ModelConfig(method=self.method, uv_resolution=self.uv_resolution, history=self.history,
-                           body_prior=self.body_prior)
+                           body_prior=self.body_prior, neighbours=self.neighbours,
+                           decoder_hidden=self.decoder_hidden)
 
     @property
     def total_steps(self) -> int:
@@ -90,7 +92,10 @@ class TrainConfig:
 
 PRESETS = {
     # Sized for a 2-core CPU: minutes per method.
-    "quick": TrainConfig(preset="quick", body_prior=True),
+    "quick": TrainConfig(
+        preset="quick", body_prior=True, neighbours=8, decoder_hidden=64,
+        stage1_points=(1024, 1024, 256), stage2_points=(512, 512, 256), stage2_steps=30,
+    ),
     # The paper's numbers (Sec. 3.4 and REFERENCE): a GPU job.
     "paper": TrainConfig(
         preset="paper", uv_resolution=256, stage1_steps=90000, stage2_steps=7500,
@@ -155,34 +160,70 @@ def _frame(net, params, context, model_config, heights, poses):
     return frame_sdf(decode, context, features, poses[-1], model_config)
 
 
+def _window_frame(net, params, context, window, model_config, heights, r):
+    """Rollout step r of a window: the predicted frame's SDF and its IGR loss (loss, terms)."""
+    poses = jax.lax.dynamic_slice_in_dim(window.poses, r, model_config.pose_frames)
+    sdf = _frame(net, params, context, model_config, heights, poses)
+    loss, terms = igr_loss(
+        sdf, window.surface_points[r], window.surface_normals[r],
+        window.perturbed_points[r], window.uniform_points[r],
+    )
+    return sdf, poses, loss, terms
+
+
+def rollout_histories(params, context: BodyContext, window, config: TrainConfig, rollout: int):
+    """The height histories (R,T,N) that the R rollout steps of a window read: the window's
+    ground truth for step 0, then each step's own prediction re-encoded by `encode_heights`,
+    replacing the oldest heights. A `lax.scan` over the first R-1 steps; not differentiated."""
+    model_config = config.model_config()
+    net = AutoAvatar(model_config)
+    history = window.heights[-model_config.history :]
+    if not model_config.uses_heights or rollout == 1:
+        return jnp.broadcast_to(history, (rollout,) + history.shape)
+
+    def step(heights, r):
+        sdf, poses, _, _ = _window_frame(net, params, context, window, model_config, heights, r)
+        predicted = encode_heights(context, sdf, poses[-1], model_config)
+        return jnp.concatenate([heights[1:], predicted[None]], axis=0), heights
+
+    last, earlier = jax.lax.scan(step, jax.lax.stop_gradient(history), jnp.arange(rollout - 1))
+    return jax.lax.stop_gradient(jnp.concatenate([earlier, last[None]], axis=0))
+
+
 def rollout_loss(params, context: BodyContext, window, config: TrainConfig, rollout: int):
     """Mean IGR loss over `rollout` autoregressive steps of one window; (loss, terms).
 
-    The carry is the height history (T,N): step r predicts frame T+r from it and the poses
-    window.poses[r : r + pose_frames], then its own prediction, encoded by signed_heights
-    (detached unless config.differentiable_rollout), replaces the oldest heights.
+    Step r predicts frame T+r from its height history and the poses
+    window.poses[r : r + pose_frames]. Detached (the paper's default), the histories come from
+    a forward-only scan (`rollout_histories`) and the R losses are then independent, so they
+    are differentiated side by side under vmap: on XLA:CPU the gradient of a scan whose body
+    is an IGR loss (itself a gradient) costs two to three times as much
+    (benchmarks/train_step.py). With config.differentiable_rollout the loss is a `lax.scan`
+    whose carry is the history, back-propagating through each re-encoding's root find
+    (implicit function theorem), each step rematerialised so memory stays one step's.
     """
     model_config = config.model_config()
     net = AutoAvatar(model_config)
-    frames = model_config.pose_frames
-    history = window.heights[-model_config.history :]
+
+    def frame_loss(heights, r):
+        _, _, loss, terms = _window_frame(net, params, context, window, model_config, heights, r)
+        return loss, terms
+
+    if not config.differentiable_rollout:
+        histories = rollout_histories(params, context, window, config, rollout)
+        if rollout == 1:
+            return frame_loss(histories[0], 0)
+        losses, terms = jax.vmap(frame_loss)(histories, jnp.arange(rollout))
+        return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 
     def step(heights, r):
-        poses = jax.lax.dynamic_slice_in_dim(window.poses, r, frames)
-        sdf = _frame(net, params, context, model_config, heights, poses)
-        loss, terms = igr_loss(
-            sdf, window.surface_points[r], window.surface_normals[r],
-            window.perturbed_points[r], window.uniform_points[r],
-        )
-        if model_config.uses_heights and rollout > 1:
-            _, _, posed, normals = posed_observers(context, poses[-1])
-            predicted = signed_heights(sdf, posed.vertices, normals, model_config.h_min, model_config.h_max)
-            if not config.differentiable_rollout:
-                predicted = jax.lax.stop_gradient(predicted)
+        sdf, poses, loss, terms = _window_frame(net, params, context, window, model_config, heights, r)
+        if model_config.uses_heights:
+            predicted = encode_heights(context, sdf, poses[-1], model_config)
             heights = jnp.concatenate([heights[1:], predicted[None]], axis=0)
         return heights, (loss, terms)
 
-    # Rematerialise each step in the backward pass: memory stays one step's, whatever R.
+    history = window.heights[-model_config.history :]
     _, (losses, terms) = jax.lax.scan(jax.checkpoint(step), history, jnp.arange(rollout))
     return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 

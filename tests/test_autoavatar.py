@@ -94,3 +94,31 @@ def test_body_prior_starts_at_the_body(context16, small_body):
     medians = [np.median(np.asarray(sdf(jnp.asarray(vertices + o * normals)))) for o in (-0.01, 0.0, 0.01)]
     assert all(abs(m - o) < 4e-3 for m, o in zip(medians, (-0.01, 0.0, 0.01))), medians
     assert 0.7 < (medians[2] - medians[0]) / 0.02 < 1.3
+
+
+def test_ours_prior_holds_the_latest_surface(context16, small_body):
+    """With the prior, untrained 'ours' predicts the last frame's surface: the zero level sits
+    at the latest heights, and vertices without a crossing (h_min) fall back to the body."""
+    from autoavatar_jax.body.model import vertex_normals
+
+    model, _ = small_body
+    config = ModelConfig(uv_resolution=16, body_prior=True)
+    net = AutoAvatar(config)
+    n = model.num_vertices
+    latest = jnp.where(jnp.arange(n) % 5 == 0, config.h_min, 0.01)
+    heights = jnp.zeros((config.history, n)).at[-1].set(latest)
+    poses = jnp.zeros((config.pose_frames, 75))
+    params = net.init(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
+    features = net.apply(params, context16, heights, poses, method=AutoAvatar.encode)
+    assert features.shape == (n, 65)
+    sdf = frame_sdf(lambda *a: net.apply(params, *a, method=AutoAvatar.decode), context16, features, poses[-1], config)
+    vertices = np.asarray(model.v_template)
+    normals = np.asarray(vertex_normals(model.v_template, model.faces))
+    values = np.asarray(sdf(jnp.asarray(vertices + 0.01 * normals)))
+    assert abs(np.median(values)) < 4e-3
+    # Without the prior the same untrained network's zero level is nowhere near.
+    plain = ModelConfig(uv_resolution=16, body_prior=True, method="pose_dpose")
+    body_only = frame_sdf(lambda *a: AutoAvatar(plain).apply(
+        AutoAvatar(plain).init(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3))), *a,
+        method=AutoAvatar.decode), context16, features[:, :64], poses[-1], plain)
+    assert abs(np.median(np.asarray(body_only(jnp.asarray(vertices + 0.01 * normals)))) - 0.01) < 4e-3

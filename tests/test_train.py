@@ -88,3 +88,57 @@ def test_non_finite_steps_are_skipped(data):
     fresh = init_state(TINY, data.context)
     for a, b in zip(jax.tree_util.tree_leaves(after.params), jax.tree_util.tree_leaves(fresh.params)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data):
+    """The detached rollout (forward scan for the histories, then side-by-side losses) gives
+    the same loss as the differentiable scan, and step 1 reads step 0's re-encoded prediction."""
+    from autoavatar_jax.data.pipeline import PointCounts, sample_window
+    from autoavatar_jax.train import rollout_histories, rollout_loss
+
+    config = dataclasses.replace(TINY, rollout=3)
+    state = init_state(config, data.context)
+    # A live output layer, so the prediction differs from the ground truth it starts from.
+    leaves, treedef = jax.tree_util.tree_flatten(state.params)
+    keys = jax.random.split(jax.random.key(5), len(leaves))
+    params = jax.tree_util.tree_unflatten(
+        treedef, [x + 1e-3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)]
+    )
+    from autoavatar_jax.data.pipeline import with_rollout
+
+    window = sample_window(jax.random.key(0), with_rollout(data.caches[1], 3), PointCounts(64, 64, 32))
+    histories = rollout_histories(params, data.context, window, config, 3)
+    assert histories.shape == (3, 3, data.context.body.num_vertices)
+    np.testing.assert_array_equal(histories[0], window.heights)
+    np.testing.assert_array_equal(histories[1, :2], window.heights[1:])
+    assert not np.allclose(histories[1, 2], window.target_heights[0])
+    detached, _ = rollout_loss(params, data.context, window, config, 3)
+    scanned, _ = rollout_loss(params, data.context, window, dataclasses.replace(config, differentiable_rollout=True), 3)
+    np.testing.assert_allclose(detached, scanned, rtol=1e-5)
+
+
+def test_overfits_a_two_frame_window(tiny_cache):
+    """Training fits two frames: with the history shifted 2.5 cm outwards the untrained model
+    (which holds the latest surface) misses the scans by about that much, and training must
+    learn to undo it through the UNet, the features and the decoder: the surface loss falls at
+    least tenfold."""
+    from autoavatar_jax.data.pipeline import device_cache_from_arrays
+    from autoavatar_jax.data.prepare import load_sequence_arrays
+
+    config = dataclasses.replace(
+        TINY, stage1_steps=80, stage2_steps=0, learning_rate=1e-3, stage1_points=(256, 256, 64)
+    )
+    data = load_training_data(tiny_cache, config)
+    arrays = {k: np.asarray(v) for k, v in load_sequence_arrays(tiny_cache, "jumping_jacks").items()}
+    arrays["heights"] = arrays["heights"] + 0.025
+    # Frames 0-4 with a history of 3 hold exactly two windows: targets 3 and 4.
+    cache = device_cache_from_arrays({"jumping_jacks": arrays}, [("jumping_jacks", 0, 5)], history=3)
+    assert cache.window_starts.shape == (2,)
+    state, context = jax.device_put((init_state(config, data.context), data.context), jax.devices()[0])
+    step = make_train_step(config, 1)
+    surface = []
+    for _ in range(config.stage1_steps):
+        state, metrics = step(state, cache, context)
+        surface.append(float(metrics["surface"]))
+    assert surface[0] > 0.015
+    assert np.mean(surface[-10:]) < 0.1 * surface[0], (surface[0], surface[-10:])

@@ -26,6 +26,7 @@ from autoavatar_jax.body.observers import extremity_mask, farthest_point_observe
 from autoavatar_jax.body.uv import UVLayout, UVRaster, from_uv, rasterize, to_uv
 from autoavatar_jax.model import features as F
 from autoavatar_jax.model.decoder import SDFDecoder, knn, neighbour_geometry
+from autoavatar_jax.model.heights import signed_heights
 from autoavatar_jax.model.unet import PoseCompressor, UNet
 
 METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
@@ -35,24 +36,32 @@ PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """method; uv_resolution S (divisible by 16); history T; feature channels C; k neighbours;
-    compressed pose channels; tcn_window poses for pose_tcn; the height range.
+    the decoder's hidden width; compressed pose channels; tcn_window poses for pose_tcn; the
+    height range and the tolerance (m) and iteration cap of re-encoding predicted surfaces.
 
-    body_prior adds the posed body's own signed distance (the neighbours' tangent-plane
-    distances, blended over prior_width metres) to the decoder's output, so the network starts
-    from the body and learns the residual: an addition to the paper that makes short CPU runs
-    converge; off reproduces the paper's decoder exactly."""
+    body_prior adds a prior signed distance to the decoder's output, so the network starts from
+    it and learns the residual: the posed body's own signed distance (the neighbours'
+    tangent-plane distances, blended over prior_width metres), for 'ours' offset by the latest
+    height of the history, so the untrained autoregressive model already holds the last
+    surface. An addition to the paper that makes short CPU runs converge; off reproduces the
+    paper's decoder exactly."""
 
     method: str = "ours"
     uv_resolution: int = 256
     history: int = 3
     feature_channels: int = 64
     neighbours: int = 20
+    decoder_hidden: int = 128
     compressed_channels: int = 32
     tcn_window: int = 16
     h_min: float = -0.02
     h_max: float = 0.08
     body_prior: bool = False
     prior_width: float = 0.02
+    # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
+    # float32 resolution: a looser tolerance and capped iterations keep rollouts cheap.
+    height_atol: float = 1e-5
+    height_max_steps: int = 4
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -140,10 +149,12 @@ class AutoAvatar(nn.Module):
             if c.method != "pose":
                 self.derivative_compressor = PoseCompressor(98, c.compressed_channels)
         self.unet = UNet(c.unet_channels, c.feature_channels)
-        self.decoder = SDFDecoder(feature_channels=c.feature_channels, zero_output=c.body_prior)
+        self.decoder = SDFDecoder(hidden=c.decoder_hidden, feature_channels=c.feature_channels,
+                                  zero_output=c.body_prior)
 
     def encode(self, context: BodyContext, heights, poses):
-        """Per-vertex dynamic features Z (N,C) of the next frame.
+        """Per-vertex dynamic features Z (N,C) of the next frame; (N,C+1) with the prior's
+        height offsets appended as the last channel when 'ours' has body_prior.
 
         heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
         poses (config.pose_frames,75), the last one being the frame to predict.
@@ -163,13 +174,21 @@ class AutoAvatar(nn.Module):
             if c.uses_heights:
                 maps.insert(0, to_uv(raster, F.height_features(heights)))
             maps = jnp.concatenate(maps, axis=-1)
-        return from_uv(raster, self.unet(maps))
+        features = from_uv(raster, self.unet(maps))
+        if c.body_prior and c.uses_heights:
+            # h_min marks "no crossing found": no evidence of the surface, so the body it is.
+            latest = jnp.where(heights[-1] > c.h_min, heights[-1], 0.0)
+            features = jnp.concatenate([features, latest[:, None]], axis=-1)
+        return features
 
     def decode(self, neighbour_features, distance, cosine):
-        """SDF (P,) from (P,k,C) neighbour features and (P,k) distances and cosines."""
+        """SDF (P,) from (P,k,C) neighbour features (the output of `encode` gathered) and (P,k)
+        distances and cosines."""
+        c = self.config
         sdf = self.decoder(neighbour_features, distance, cosine)
-        if self.config.body_prior:
-            sdf = sdf + body_distance(distance, cosine, self.config.prior_width)
+        if c.body_prior:
+            offsets = neighbour_features[..., c.feature_channels] if c.uses_heights else 0.0
+            sdf = sdf + body_distance(distance, cosine, c.prior_width, offsets)
         return sdf
 
     def __call__(self, context: BodyContext, heights, poses, queries):
@@ -206,11 +225,21 @@ def frame_sdf(decode, context: BodyContext, features, pose, config: ModelConfig)
     return sdf
 
 
-def body_distance(distance, cosine, width: float):
+def encode_heights(context: BodyContext, sdf, pose, config: ModelConfig):
+    """The signed heights (N,) of a predicted surface sdf ((P,3) -> (P,)) along the normals of
+    the body posed by pose (75,): what the next autoregressive step reads."""
+    _, _, posed, normals = posed_observers(context, pose)
+    return signed_heights(sdf, posed.vertices, normals, config.h_min, config.h_max,
+                          max_steps=config.height_max_steps, atol=config.height_atol, rtol=0.0)
+
+
+def body_distance(distance, cosine, width: float, offsets=0.0):
     """An approximate signed distance to the posed body from (P,k) neighbour distances and
-    cosines: the neighbours' tangent-plane distances d c, blended by softmax(-d^2 / width^2)."""
+    cosines: the neighbours' tangent-plane distances d c, blended by softmax(-d^2 / width^2);
+    with offsets (P,k) (heights along the neighbours' normals) the distance to the body's
+    surface moved out by them."""
     weights = jax.nn.softmax(-((distance - distance[..., :1]) ** 2) / width**2, axis=-1)
-    return jnp.sum(weights * distance * cosine, axis=-1)
+    return jnp.sum(weights * (distance * cosine - offsets), axis=-1)
 
 
 def freeze_extremities(features, reference, mask):

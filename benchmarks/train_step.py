@@ -1,0 +1,97 @@
+"""Seconds per training step and compile times, per method, stage and preset, as JSON.
+
+python benchmarks/train_step.py --cache CACHE [--presets quick,paper] [--methods ours,pose,...]
+    [--steps 3] [--sequences 2]
+
+Steps run exactly as `autoavatar_jax.train.train` runs them: inputs committed to the device
+first, state threaded from step to step. The first call of a stage is its compile time (plus
+one step); the steady state is the mean of the next `--steps` calls. Poses and heights come
+from the cache, so the rollout's root finds see real surfaces; when a preset draws more
+points per frame than the cache's pool holds (the paper preset on a quick cache), the pool is
+tiled to size, which changes no shape the step compiles for and no cost it pays.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import jax
+import numpy as np
+
+from autoavatar_jax.data.pipeline import device_cache_from_arrays, with_rollout
+from autoavatar_jax.data.prepare import load_manifest, load_sequence_arrays
+from autoavatar_jax.model.autoavatar import METHODS
+from autoavatar_jax.train import init_state, load_training_data, make_train_step, preset_config
+
+
+def stand_in_caches(cache_dir, config, sequences: int):
+    """Stage 1 and 2 DeviceCaches of the first `sequences` training sequences, with every
+    frame's point pool tiled up to what the config draws."""
+    manifest = load_manifest(cache_dir)
+    names = list(dict.fromkeys(name for name, _, _ in manifest["split"]["train"]))[:sequences]
+    need = max(max(config.stage1_points[:2]), max(config.stage2_points[:2]))
+    arrays = {}
+    for name in names:
+        loaded = {k: np.asarray(v) for k, v in load_sequence_arrays(cache_dir, name).items()}
+        repeats = -(-need // loaded["points"].shape[1])
+        for key in ("points", "normals"):
+            loaded[key] = np.tile(loaded[key], (1, repeats, 1))
+        arrays[name] = loaded
+    history = config.model_config().pose_frames - 1
+    ranges = [(name, 0, arrays[name]["poses"].shape[0]) for name in names]
+    stage1 = device_cache_from_arrays(arrays, ranges, history=history, rollout=1)
+    return {1: stage1, 2: with_rollout(stage1, config.rollout)}
+
+
+def time_stage(config, stage: int, data, caches, steps: int) -> dict:
+    device = jax.devices()[0]
+    state, context, cache = jax.device_put((init_state(config, data.context), data.context, caches[stage]), device)
+    step = make_train_step(config, stage)
+    started = time.perf_counter()
+    state, _ = step(state, cache, context)
+    jax.block_until_ready(state)
+    first = time.perf_counter() - started
+    # The step after the first also runs before timing: nothing may compile inside the window.
+    state, _ = step(state, cache, context)
+    jax.block_until_ready(state)
+    started = time.perf_counter()
+    for _ in range(steps):
+        state, _ = step(state, cache, context)
+    jax.block_until_ready(state)
+    return {"compile_and_first_step_s": round(first, 2), "seconds_per_step": round((time.perf_counter() - started) / steps, 3),
+            "traces": step._cache_size()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cache", required=True)
+    parser.add_argument("--presets", default="quick,paper")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--stages", default="1,2")
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--sequences", type=int, default=2)
+    args = parser.parse_args()
+    results = []
+    for preset in args.presets.split(","):
+        for method in args.methods.split(","):
+            config = preset_config(preset, method=method)
+            data = load_training_data(args.cache, config)
+            caches = stand_in_caches(args.cache, config, args.sequences)
+            for stage in (int(s) for s in args.stages.split(",")):
+                entry = {"preset": preset, "method": method, "stage": stage,
+                         "points": list(config.stage1_points if stage == 1 else config.stage2_points),
+                         "uv_resolution": config.uv_resolution, "neighbours": config.neighbours,
+                         "decoder_hidden": config.decoder_hidden,
+                         "rollout": 1 if stage == 1 else config.rollout,
+                         **time_stage(config, stage, data, caches, args.steps)}
+                print(json.dumps(entry), flush=True)
+                results.append(entry)
+    print(json.dumps({"device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
+                      "cpu": platform.processor() or platform.machine(), "results": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from autoavatar_jax.evaluate import (
+    REPORTED_STEPS,
+    height_errors,
+    rollout,
+    rollout_inputs,
+    start_frames,
+    step_history,
+    step_sdf,
+)
+from autoavatar_jax.model.autoavatar import (
+    AutoAvatar,
+    ModelConfig,
+    build_context,
+    encode_heights,
+    frame_sdf,
+    freeze_extremities,
+)
+
+
+def test_start_frames_bookkeeping():
+    # Every 20th frame, with 30 frames from each start inside the sequence.
+    np.testing.assert_array_equal(start_frames(120, history=3), [20, 40, 60, 80])
+    np.testing.assert_array_equal(start_frames(240, history=3), np.arange(20, 211, 20))
+    # The TCN reads 15 poses before its first prediction: 20 still has them.
+    np.testing.assert_array_equal(start_frames(120, history=15), [20, 40, 60, 80])
+    np.testing.assert_array_equal(start_frames(100, history=25), [40, 60])
+    assert start_frames(49, history=3).size == 0
+    assert REPORTED_STEPS == (1, 2, 4, 8, 16, 30)
+    with pytest.raises(ValueError, match="every"):
+        start_frames(100, history=3, every=0)
+
+
+@pytest.fixture(scope="module")
+def live_model(small_body):
+    """An untrained 'ours' (paper decoder) with perturbed weights, so every input matters."""
+    model, layout = small_body
+    config = ModelConfig(uv_resolution=16, neighbours=8, decoder_hidden=32)
+    context = build_context(model, layout, config)
+    net = AutoAvatar(config)
+    n = model.num_vertices
+    params = net.init(jax.random.key(0), context, jnp.zeros((3, n)), jnp.zeros((4, 75)), jnp.zeros((4, 3)))
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    params = jax.tree_util.tree_unflatten(treedef, [x + 1e-2 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    return config, context, params
+
+
+def test_rollout_reads_ground_truth_then_its_own_predictions(live_model):
+    config, context, params = live_model
+    n = context.body.num_vertices
+    length, horizon = 12, 3
+    poses = 0.1 * jax.random.normal(jax.random.key(2), (length, 75))
+    heights = 0.005 + 0.002 * jax.random.normal(jax.random.key(3), (length, n))
+    starts = np.array([3, 6])
+    inputs = rollout_inputs(poses, heights, starts, config, horizon)
+    assert inputs.poses.shape == (2, 3 + horizon, 75) and inputs.history.shape == (2, 3, n)
+    predicted, reference = jax.jit(rollout, static_argnums=(2, 4))(params, context, config, inputs, horizon)
+    assert predicted.shape == (2, horizon, n) and reference.shape[:2] == (2, n)
+
+    # Start 6, step by step by hand: ground truth 3..5 first, then the predictions.
+    net = AutoAvatar(config)
+    decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
+    history = heights[3:6]
+    for k in range(horizon):
+        window = poses[6 + k - 3 : 6 + k + 1]
+        features = net.apply(params, context, history, window, method=AutoAvatar.encode)
+        if k == 0:
+            first = features
+        features = freeze_extremities(features, first, context.extremity) if k else features
+        expected = encode_heights(context, frame_sdf(decode, context, features, window[-1], config), window[-1], config)
+        np.testing.assert_allclose(predicted[1, k], expected, atol=2e-5)
+        np.testing.assert_array_equal(step_history(inputs.history[1], predicted[1], k + 1)[:3 - k], history[:3 - k])
+        history = jnp.concatenate([history[1:], predicted[1, k][None]], axis=0)
+    assert float(jnp.abs(predicted[1, 1] - predicted[1, 0]).max()) > 1e-4
+
+    # step_sdf rebuilds a step's surface: its heights are the rollout's.
+    sdf = step_sdf(params, context, config, inputs.poses[1], inputs.history[1], predicted[1], reference[1], 2)
+    again = encode_heights(context, sdf, inputs.poses[1][-horizon + 1], config)
+    np.testing.assert_allclose(again, predicted[1, 1], atol=2e-5)
+
+
+def test_height_errors():
+    truth = jnp.array([[[0.01, -0.02, 0.0]]])
+    predicted = jnp.array([[[0.012, 0.05, 0.003]]])
+    np.testing.assert_allclose(height_errors(predicted, truth, -0.02), [0.0025])
