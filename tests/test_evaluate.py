@@ -65,14 +65,21 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_model):
     # Start 6, step by step by hand: ground truth 3..5 first, then the predictions.
     net = AutoAvatar(config)
     decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
+
+    @jax.jit
+    def by_hand(history, window, first, frozen):
+        features = net.apply(params, context, history, window, method=AutoAvatar.encode)
+        features = jnp.where(frozen, freeze_extremities(features, first, context.extremity), features)
+        sdf = frame_sdf(decode, context, features, window[-1], config)
+        return features, encode_heights(context, sdf, window[-1], config)
+
     history = heights[3:6]
+    first = jnp.zeros((n, reference.shape[-1]))
     for k in range(horizon):
         window = poses[6 + k - 3 : 6 + k + 1]
-        features = net.apply(params, context, history, window, method=AutoAvatar.encode)
+        features, expected = by_hand(history, window, first, k > 0)
         if k == 0:
             first = features
-        features = freeze_extremities(features, first, context.extremity) if k else features
-        expected = encode_heights(context, frame_sdf(decode, context, features, window[-1], config), window[-1], config)
         np.testing.assert_allclose(predicted[1, k], expected, atol=2e-5)
         np.testing.assert_array_equal(step_history(inputs.history[1], predicted[1], k + 1)[:3 - k], history[:3 - k])
         history = jnp.concatenate([history[1:], predicted[1, k][None]], axis=0)

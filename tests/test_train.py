@@ -96,7 +96,7 @@ def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data):
     from autoavatar_jax.data.pipeline import PointCounts, sample_window
     from autoavatar_jax.train import rollout_histories, rollout_loss
 
-    config = dataclasses.replace(TINY, rollout=3)
+    config = dataclasses.replace(TINY, rollout=3, neighbours=8, decoder_hidden=32)
     state = init_state(config, data.context)
     # A live output layer, so the prediction differs from the ground truth it starts from.
     leaves, treedef = jax.tree_util.tree_flatten(state.params)
