@@ -17,10 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from autoavatar_jax.data.prepare import load_manifest
 from autoavatar_jax.model.autoavatar import (
     AutoAvatar,
     BodyContext,
     ModelConfig,
+    decoder_of,
     encode_heights,
     frame_sdf,
     freeze_extremities,
@@ -84,18 +86,23 @@ def rollout(params, context: BodyContext, config: ModelConfig, inputs: RolloutIn
     net = AutoAvatar(config)
     frames = config.pose_frames
 
+    if not config.uses_heights:
+        # Without heights every step is a pure function of its poses: only the first frame's
+        # features (the extremities' reference) need computing here.
+        first = jax.vmap(lambda p, h: net.apply(params, context, h, p[:frames], method=AutoAvatar.encode))(
+            inputs.poses, inputs.history
+        )
+        return jnp.zeros(inputs.history.shape[:1] + (horizon,) + inputs.history.shape[2:]), first
+    decode = decoder_of(net, params)
+
     def one(poses, history):
         def step(carry, r):
             heights, reference = carry
             window = jax.lax.dynamic_slice_in_dim(poses, r, frames)
             features = _step_features(net, params, context, config, heights, window, reference, r == 0)
             reference = jnp.where(r == 0, features, reference)
-            if config.uses_heights:
-                decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
-                sdf = frame_sdf(decode, context, features, window[-1], config)
-                predicted = encode_heights(context, sdf, window[-1], config)
-            else:
-                predicted = jnp.zeros_like(heights[0])
+            sdf = frame_sdf(decode, context, features, window[-1], config)
+            predicted = encode_heights(context, sdf, window[-1], config)
             heights = jnp.concatenate([heights[1:], predicted[None]], axis=0)
             return (heights, reference), predicted
 
@@ -124,8 +131,7 @@ def step_sdf(params, context: BodyContext, config: ModelConfig, poses, history, 
     window = poses[step - 1 : step - 1 + config.pose_frames]
     heights = step_history(history, predicted, step)
     features = _step_features(net, params, context, config, heights, window, reference, step == 1)
-    decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
-    return frame_sdf(decode, context, features, window[-1], config)
+    return frame_sdf(decoder_of(net, params), context, features, window[-1], config)
 
 
 def height_errors(predicted, truth, h_min: float):
@@ -145,8 +151,7 @@ def load_run_record(run_dir) -> dict:
 
 def evaluation_ranges(cache_dir, split: str) -> list[tuple[str, int, int]]:
     """The (sequence, start, stop) frame ranges of an evaluation split of a prepared cache."""
-    with open(Path(cache_dir) / "manifest.json") as f:
-        splits = json.load(f)["split"]
+    splits = load_manifest(cache_dir)["split"]
     if split not in splits:
         raise ValueError(f"{cache_dir} has no split '{split}'; it has {', '.join(splits)}")
     return [(name, int(a), int(b)) for name, a, b in splits[split]]

@@ -43,6 +43,7 @@ from autoavatar_jax.model.autoavatar import (
     BodyContext,
     ModelConfig,
     build_context,
+    decoder_of,
     encode_heights,
     frame_sdf,
 )
@@ -156,8 +157,7 @@ def init_state(config: TrainConfig, context: BodyContext) -> TrainState:
 def _frame(net, params, context, model_config, heights, poses):
     """Features and SDF of the frame predicted from heights (T,N) and poses (pose_frames,75)."""
     features = net.apply(params, context, heights, poses, method=AutoAvatar.encode)
-    decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
-    return frame_sdf(decode, context, features, poses[-1], model_config)
+    return frame_sdf(decoder_of(net, params), context, features, poses[-1], model_config)
 
 
 def _window_frame(net, params, context, window, model_config, heights, r):
@@ -186,7 +186,7 @@ def rollout_histories(params, context: BodyContext, window, config: TrainConfig,
         predicted = encode_heights(context, sdf, poses[-1], model_config)
         return jnp.concatenate([heights[1:], predicted[None]], axis=0), heights
 
-    last, earlier = jax.lax.scan(step, jax.lax.stop_gradient(history), jnp.arange(rollout - 1))
+    last, earlier = jax.lax.scan(step, history, jnp.arange(rollout - 1))
     return jax.lax.stop_gradient(jnp.concatenate([earlier, last[None]], axis=0))
 
 

@@ -225,6 +225,12 @@ def frame_sdf(decode, context: BodyContext, features, pose, config: ModelConfig)
     return sdf
 
 
+def decoder_of(net: AutoAvatar, params):
+    """net's decode bound to params: (neighbour_features, distance, cosine) -> SDF, the
+    `decode` argument of `frame_sdf`."""
+    return lambda *a: net.apply(params, *a, method=AutoAvatar.decode)
+
+
 def encode_heights(context: BodyContext, sdf, pose, config: ModelConfig):
     """The signed heights (N,) of a predicted surface sdf ((P,3) -> (P,)) along the normals of
     the body posed by pose (75,): what the next autoregressive step reads."""
