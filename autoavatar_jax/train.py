@@ -425,6 +425,8 @@ def main(argv=None) -> int:
     parser.add_argument("--stage1-steps", type=int, default=None)
     parser.add_argument("--stage2-steps", type=int, default=None)
     parser.add_argument("--uv-resolution", type=int, default=None)
+    parser.add_argument("--learning-rate", type=float, default=None, help="stage 1 Adam rate")
+    parser.add_argument("--finetune-learning-rate", type=float, default=None, help="stage 2 Adam rate")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--differentiable-rollout", action="store_true",
                         help="back-propagate through the height encoding of the rollout")
@@ -434,7 +436,8 @@ def main(argv=None) -> int:
     try:
         config = preset_config(
             args.preset, method=args.method, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
-            uv_resolution=args.uv_resolution, seed=args.seed,
+            uv_resolution=args.uv_resolution, seed=args.seed, learning_rate=args.learning_rate,
+            finetune_learning_rate=args.finetune_learning_rate,
             differentiable_rollout=args.differentiable_rollout or None,
         )
         state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet)

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +10,8 @@ from autoavatar_jax.model.autoavatar import (
     AutoAvatar,
     ModelConfig,
     build_context,
+    decoder_of,
+    encode_heights,
     frame_sdf,
     freeze_extremities,
 )
@@ -96,29 +100,34 @@ def test_body_prior_starts_at_the_body(context16, small_body):
     assert 0.7 < (medians[2] - medians[0]) / 0.02 < 1.3
 
 
-def test_ours_prior_holds_the_latest_surface(context16, small_body):
-    """With the prior, untrained 'ours' predicts the last frame's surface: the zero level sits
-    at the latest heights, and vertices without a crossing (h_min) fall back to the body."""
-    from autoavatar_jax.body.model import vertex_normals
-
-    model, _ = small_body
+def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
+    """Untrained, 'ours' with the prior predicts the last frame's surface and the baselines the
+    body: re-encoding their SDFs gives back the latest heights (0 where none was found, the
+    body) and zero, well within the millimetres by which uncalibrated tangent planes miss."""
+    model, layout = small_body
     config = ModelConfig(uv_resolution=16, body_prior=True)
-    net = AutoAvatar(config)
+    context = build_context(model, layout, config)
+    assert float(jnp.mean(context.prior_bias[0])) > 5e-4  # the uncalibrated prior sits outwards
     n = model.num_vertices
-    latest = jnp.where(jnp.arange(n) % 5 == 0, config.h_min, 0.01)
+    # A smooth offset field, with one region (the top tenth of the body) without a crossing.
+    up = model.v_template[:, 1]
+    smooth = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
+    latest = jnp.where(up > jnp.percentile(up, 90), config.h_min, smooth)
     heights = jnp.zeros((config.history, n)).at[-1].set(latest)
+    expected = {"ours": jnp.where(latest > config.h_min, latest, 0.0), "pose_dpose": jnp.zeros(n)}
     poses = jnp.zeros((config.pose_frames, 75))
-    params = net.init(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
-    features = net.apply(params, context16, heights, poses, method=AutoAvatar.encode)
-    assert features.shape == (n, 65)
-    sdf = frame_sdf(lambda *a: net.apply(params, *a, method=AutoAvatar.decode), context16, features, poses[-1], config)
-    vertices = np.asarray(model.v_template)
-    normals = np.asarray(vertex_normals(model.v_template, model.faces))
-    values = np.asarray(sdf(jnp.asarray(vertices + 0.01 * normals)))
-    assert abs(np.median(values)) < 4e-3
-    # Without the prior the same untrained network's zero level is nowhere near.
-    plain = ModelConfig(uv_resolution=16, body_prior=True, method="pose_dpose")
-    body_only = frame_sdf(lambda *a: AutoAvatar(plain).apply(
-        AutoAvatar(plain).init(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3))), *a,
-        method=AutoAvatar.decode), context16, features[:, :64], poses[-1], plain)
-    assert abs(np.median(np.asarray(body_only(jnp.asarray(vertices + 0.01 * normals)))) - 0.01) < 4e-3
+    for method, target in expected.items():
+        method_config = ModelConfig(uv_resolution=16, body_prior=True, method=method)
+        net = AutoAvatar(method_config)
+        params = net.init(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
+
+        def reencode(context):
+            features = net.apply(params, context, heights, poses, method=AutoAvatar.encode)
+            sdf = frame_sdf(decoder_of(net, params), context, features, poses[-1], method_config)
+            return encode_heights(context, sdf, poses[-1], method_config)
+
+        error = np.abs(np.asarray(jax.jit(reencode)(context) - target))
+        uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
+        error_uncalibrated = np.abs(np.asarray(jax.jit(reencode)(uncalibrated) - target))
+        assert np.median(error) < 1e-3, (method, np.median(error))
+        assert np.median(error) < 0.4 * np.median(error_uncalibrated), (method, np.median(error), np.median(error_uncalibrated))

@@ -29,6 +29,10 @@ from autoavatar_jax.model.decoder import SDFDecoder, knn, neighbour_geometry
 from autoavatar_jax.model.heights import signed_heights
 from autoavatar_jax.model.unet import PoseCompressor, UNet
 
+# The second height (m) at which the body prior's bias is measured: typical soft tissue and
+# clothing offsets lie between it and 0, where the linear interpolation leaves 0.1 mm on average.
+PRIOR_CALIBRATION_HEIGHT = 0.01
+
 METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
 PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN"}
 
@@ -43,8 +47,10 @@ class ModelConfig:
     it and learns the residual: the posed body's own signed distance (the neighbours'
     tangent-plane distances, blended over prior_width metres), for 'ours' offset by the latest
     height of the history, so the untrained autoregressive model already holds the last
-    surface. An addition to the paper that makes short CPU runs converge; off reproduces the
-    paper's decoder exactly."""
+    surface. Blended tangent planes sit outside a convex surface, so the offsets are
+    calibrated by the prior's own rest-pose heights (`BodyContext.prior_bias`): re-encoding
+    the untrained prediction gives back the heights it was offset by. An addition to the
+    paper that makes short CPU runs converge; off reproduces the paper's decoder exactly."""
 
     method: str = "ours"
     uv_resolution: int = 256
@@ -97,30 +103,55 @@ class ModelConfig:
 @dataclasses.dataclass(frozen=True)
 class BodyContext:
     """The body's constants: the model, its UV raster, observer indices (M,), the 1-ring
-    association (J,J-1) and the head/hands/feet mask (N,)."""
+    association (J,J-1), the head/hands/feet mask (N,) and the body prior's height bias (2,N)
+    (`prior_bias`; zeros without the prior)."""
 
     body: BodyModel
     raster: UVRaster
     observers: jax.Array
     association: jax.Array
     extremity: jax.Array
+    prior_bias: jax.Array
 
 
 def build_context(body: BodyModel, layout: UVLayout, config: ModelConfig, observers=None) -> BodyContext:
-    """Rasterises the layout at the config's resolution and picks the observers."""
+    """Rasterises the layout at the config's resolution, picks the observers and, with the
+    body prior, measures its height bias."""
     if layout.num_vertices != body.num_vertices:
         raise ValueError(
             f"the UV layout covers {layout.num_vertices} vertices, the body model has {body.num_vertices}"
         )
     if observers is None:
         observers = farthest_point_observers(np.asarray(body.v_template))
-    return BodyContext(
+    context = BodyContext(
         body=body,
         raster=rasterize(layout, config.uv_resolution),
         observers=jnp.asarray(observers, jnp.int32),
         association=jnp.asarray(joint_association(body.parents)),
         extremity=jnp.asarray(extremity_mask(np.asarray(body.lbs_weights))),
+        prior_bias=jnp.zeros((2, body.num_vertices), jnp.float32),
     )
+    if config.body_prior:
+        context = dataclasses.replace(context, prior_bias=prior_bias(context, config))
+    return context
+
+
+def prior_bias(context: BodyContext, config: ModelConfig):
+    """The uncalibrated body prior's height bias (2,N) along the rest-pose normals: where the
+    blended tangent planes of the neighbours put the surface when offset by 0 and by
+    PRIOR_CALIBRATION_HEIGHT, less that offset (outwards on convex parts, by millimetres);
+    0 where no crossing is found. `AutoAvatar.encode` interpolates it linearly in the height."""
+    pose = jnp.zeros((75,), jnp.float32)
+    exact = dataclasses.replace(config, height_max_steps=16, height_atol=1e-7)
+
+    @jax.jit
+    def measure(context, offset):
+        features = jnp.full((context.body.num_vertices, 1), offset, jnp.float32)
+        decode = lambda f, distance, cosine: body_distance(distance, cosine, config.prior_width, f[..., 0])  # noqa: E731
+        heights = encode_heights(context, frame_sdf(decode, context, features, pose, exact), pose, exact)
+        return jnp.where(heights > config.h_min, heights - offset, 0.0)
+
+    return jnp.stack([measure(context, 0.0), measure(context, PRIOR_CALIBRATION_HEIGHT)])
 
 
 class PoseTCN(nn.Module):
@@ -153,8 +184,9 @@ class AutoAvatar(nn.Module):
                                   zero_output=c.body_prior)
 
     def encode(self, context: BodyContext, heights, poses):
-        """Per-vertex dynamic features Z (N,C) of the next frame; (N,C+1) with the prior's
-        height offsets appended as the last channel when 'ours' has body_prior.
+        """Per-vertex dynamic features Z (N,C) of the next frame; (N,C+1) with body_prior, the
+        prior's height offsets appended as the last channel: the latest heights for 'ours',
+        zero for the baselines, less the prior's bias.
 
         heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
         poses (config.pose_frames,75), the last one being the frame to predict.
@@ -175,10 +207,12 @@ class AutoAvatar(nn.Module):
                 maps.insert(0, to_uv(raster, F.height_features(heights)))
             maps = jnp.concatenate(maps, axis=-1)
         features = from_uv(raster, self.unet(maps))
-        if c.body_prior and c.uses_heights:
+        if c.body_prior:
             # h_min marks "no crossing found": no evidence of the surface, so the body it is.
-            latest = jnp.where(heights[-1] > c.h_min, heights[-1], 0.0)
-            features = jnp.concatenate([features, latest[:, None]], axis=-1)
+            latest = jnp.where(heights[-1] > c.h_min, heights[-1], 0.0) if c.uses_heights else 0.0
+            at_zero, at_calibration = context.prior_bias
+            offsets = latest - (at_zero + (at_calibration - at_zero) * latest / PRIOR_CALIBRATION_HEIGHT)
+            features = jnp.concatenate([features, offsets[:, None]], axis=-1)
         return features
 
     def decode(self, neighbour_features, distance, cosine):
@@ -187,8 +221,7 @@ class AutoAvatar(nn.Module):
         c = self.config
         sdf = self.decoder(neighbour_features, distance, cosine)
         if c.body_prior:
-            offsets = neighbour_features[..., c.feature_channels] if c.uses_heights else 0.0
-            sdf = sdf + body_distance(distance, cosine, c.prior_width, offsets)
+            sdf = sdf + body_distance(distance, cosine, c.prior_width, neighbour_features[..., c.feature_channels])
         return sdf
 
     def __call__(self, context: BodyContext, heights, poses, queries):
