@@ -1,35 +1,98 @@
 """`python -m experiments.dfaust`: the DFaust experiment, from raw files to the paper's table.
 
-Stages: 4D data -> preprocessing -> training -> evaluation -> report. With no --data-root
-the built-in synthetic subject 90001 is generated under --out (once; a re-run reuses it);
-with --data-root a real DFaust/AMASS tree is read in place. Training, evaluation and the
-report are announced and skipped until they exist.
+Stages: 4D data -> preprocessing -> training (one run per method) -> evaluation (the paper's
+rollout protocol on the interpolation and extrapolation sets) -> report. With no --data-root
+the built-in synthetic subject 90001 is generated under --out; with --data-root a real
+DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped on a re-run;
+--resume continues an interrupted training. OUT holds:
+
+    experiment.json            the configuration (a re-run with another one is refused)
+    data/, cache-<preset>/     the synthetic subject (if generated) and the preprocessing cache
+    train/<method>/            training runs (python -m autoavatar_jax.train layout)
+    eval/<method>.json         per-method scores; eval/<method>-meshes.npz meshes for renders
+    results.json, results.md   both sets, both metrics, the paper's numbers labelled beside
+    error_vs_rollout.png       errors against rollout length
+    renders/                   predicted vs scan PNGs, a GIF of one extrapolation rollout per method
+    timings.json               wall time of every stage
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import shutil
 import sys
 import time
+import warnings
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from autoavatar_jax.body.model import lbs
 from autoavatar_jax.data import formats
-from autoavatar_jax.data.prepare import prepare_cache
+from autoavatar_jax.data.prepare import (
+    load_manifest,
+    load_sequence_arrays,
+    load_subject_body,
+    prepare_cache,
+    simplified_scan,
+)
 from autoavatar_jax.data.synthetic4d import SUBJECT as SYNTHETIC_SUBJECT
 from autoavatar_jax.data.synthetic4d import generate_subject
+from autoavatar_jax.evaluate import (
+    EVALUATION_PRESETS,
+    REPORTED_STEPS,
+    START_EVERY,
+    ScanFractions,
+    count_scored,
+    evaluate_sequence,
+    evaluation_ranges,
+    load_registrations,
+    predicted_mesh,
+    rollout,
+    rollout_inputs,
+    start_frames,
+    summarise,
+)
+from autoavatar_jax.metrics import cube_offsets
+from autoavatar_jax.model.autoavatar import METHODS, PAPER_NAMES
+from autoavatar_jax.train import Checkpoints, init_state, load_training_data, preset_config, train
+from experiments import report
 
-PENDING_STAGES = ("training", "evaluation", "report")
+DEFAULT_METHODS = ("ours", "pose_dpose", "pose")
+# Synthetic sequences are capped for the quick preset so that the whole experiment fits a
+# laptop: 120 frames each still gives every set rollouts of the full 30 steps.
+QUICK_SYNTHETIC_FRAMES = 120
+NUM_STAGES = 5
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m experiments.dfaust", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m experiments.dfaust", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data-root", type=Path, default=None,
-                        help=f"a DFaust/AMASS tree:\n{formats.LAYOUT}\n(default: the synthetic subject)")
+                        help="a DFaust/AMASS tree (default: the built-in synthetic subject)")
     parser.add_argument("--subject", type=str, default=None, help="subject id (default: 90001 or the only one)")
     parser.add_argument("--preset", choices=("quick", "paper"), default="quick")
+    parser.add_argument("--methods", type=str, default=",".join(DEFAULT_METHODS),
+                        help=f"comma-separated, from {', '.join(METHODS)}")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/dfaust-<subject>)")
-    parser.add_argument("--frames", type=int, default=None, help="cap synthetic sequences at N frames")
+    parser.add_argument("--resume", action="store_true", help="continue interrupted trainings")
+    parser.add_argument("--force", action="store_true",
+                        help="start over in an --out made with another configuration")
+    parser.add_argument("--frames", type=int, default=None,
+                        help=f"cap synthetic sequences at N frames (quick default {QUICK_SYNTHETIC_FRAMES})")
+    parser.add_argument("--stage1-steps", type=int, default=None, help="override the preset's stage 1 steps")
+    parser.add_argument("--stage2-steps", type=int, default=None, help="override the preset's stage 2 steps")
+    parser.add_argument("--steps", type=str, default=",".join(map(str, REPORTED_STEPS)),
+                        help="reported rollout steps; the last is the horizon")
+    parser.add_argument("--start-every", type=int, default=START_EVERY, help="frames between rollout starts")
+    parser.add_argument("--mesh-resolution", type=int, default=None,
+                        help="marching-cubes cells on the longest axis (quick 128, paper 256)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser.parse_args(argv)
 
 
@@ -42,42 +105,293 @@ def main(argv=None) -> int:
         return 2
 
 
+def _methods(text: str) -> list[str]:
+    methods = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; valid methods: {', '.join(METHODS)}")
+    return list(dict.fromkeys(methods))
+
+
+def _subject(args) -> str:
+    if args.data_root is None:
+        if args.subject not in (None, SYNTHETIC_SUBJECT):
+            raise ValueError(f"unknown subject {args.subject!r}: without --data-root the only subject is the "
+                             f"synthetic {SYNTHETIC_SUBJECT}")
+        return SYNTHETIC_SUBJECT
+    subjects = formats.list_subjects(args.data_root)
+    if args.subject is None:
+        if len(subjects) != 1:
+            raise ValueError(f"--subject is needed: {args.data_root} holds subjects {', '.join(subjects)}")
+        return subjects[0]
+    if args.subject not in subjects:
+        raise ValueError(f"unknown subject {args.subject!r}; {args.data_root} holds {', '.join(subjects) or 'none'}")
+    return args.subject
+
+
+def _settings(args, subject: str) -> dict:
+    frames = args.frames
+    if frames is None and args.data_root is None and args.preset == "quick":
+        frames = QUICK_SYNTHETIC_FRAMES
+    evaluation = dataclasses.replace(
+        EVALUATION_PRESETS[args.preset],
+        steps=tuple(int(s) for s in args.steps.split(",")),
+        every=int(args.start_every),
+        **({"mesh_resolution": args.mesh_resolution} if args.mesh_resolution else {}),
+    )
+    settings = {
+        "subject": subject,
+        "preset": args.preset,
+        "data_root": None if args.data_root is None else str(args.data_root.absolute()),
+        "frames": frames,
+        "stage1_steps": args.stage1_steps,
+        "stage2_steps": args.stage2_steps,
+        "evaluation": dataclasses.asdict(evaluation),
+    }
+    return json.loads(json.dumps(settings))
+
+
+def _claim(out: Path, settings: dict, force: bool) -> None:
+    """Records the configuration in OUT/experiment.json; refuses another one unless force,
+    which deletes what was made with it."""
+    path = out / "experiment.json"
+    if path.exists():
+        recorded = json.loads(path.read_text())
+        differences = [f"{k}: {recorded.get(k)!r} there, {v!r} now" for k, v in settings.items() if recorded.get(k) != v]
+        if differences and not force:
+            raise ValueError(f"{out} holds an experiment with another configuration ({'; '.join(differences)}); "
+                             "pass --force to start over there, or choose another --out")
+        if differences:
+            for name in ("train", "eval", "renders", "data"):
+                shutil.rmtree(out / name, ignore_errors=True)
+            (out / "timings.json").unlink(missing_ok=True)
+            for stale in out.glob("cache-*"):
+                shutil.rmtree(stale, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    report._write_text(path, json.dumps(settings, indent=2))
+
+
 def run(args) -> int:
     """Runs every stage for parsed arguments; returns the exit status."""
-    subject = args.subject or (SYNTHETIC_SUBJECT if args.data_root is None else None)
-    if subject is None:
-        subjects = formats.list_subjects(args.data_root)
-        if len(subjects) != 1:
-            raise SystemExit(f"--subject is needed: {args.data_root} holds subjects {', '.join(subjects)}")
-        subject = subjects[0]
+    methods = _methods(args.methods)
+    subject = _subject(args)
+    settings = _settings(args, subject)
+    if args.data_root is not None:
+        formats.list_sequences(args.data_root, subject)
     out = args.out or Path("runs") / f"dfaust-{subject}"
-    timings = {}
+    _claim(out, settings, args.force)
+    show = not args.quiet
+    timings_path = out / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+
+    def timed(stage: str, started: float, skipped_if_done: bool = False) -> None:
+        # Data and preprocessing check their own outputs and return at once when they exist:
+        # the time that counts is the one of the run that made them.
+        if skipped_if_done and stage in timings:
+            return
+        timings[stage] = round(time.perf_counter() - started, 2)
+        report._write_text(timings_path, json.dumps(timings, indent=2))
 
     started = time.perf_counter()
     if args.data_root is None:
         data_root = out / "data"
-        print(f"[1/5] 4D data: synthetic subject {subject} in {data_root}", flush=True)
-        summary = generate_subject(data_root, frames=args.frames)
+        print(f"[1/{NUM_STAGES}] 4D data: synthetic subject {subject} in {data_root}", flush=True)
+        summary = generate_subject(data_root, frames=settings["frames"], show_progress=show)
         for name, s in summary["sequences"].items():
             print(f"      {name:22s} {s['frames']:4d} frames, soft tissue peak {s['dynamic_peak_mm']:4.1f} mm")
     else:
         data_root = args.data_root
-        print(f"[1/5] 4D data: reading subject {subject} from {data_root}", flush=True)
-        formats.list_sequences(data_root, subject)
-    timings["data_seconds"] = round(time.perf_counter() - started, 2)
+        print(f"[1/{NUM_STAGES}] 4D data: reading subject {subject} from {data_root}", flush=True)
+    timed("data", started, skipped_if_done=True)
 
     started = time.perf_counter()
     cache = out / f"cache-{args.preset}"
-    print(f"[2/5] preprocessing into {cache}", flush=True)
-    manifest = prepare_cache(data_root, subject, cache, preset=args.preset)
+    print(f"[2/{NUM_STAGES}] preprocessing into {cache}", flush=True)
+    manifest = prepare_cache(data_root, subject, cache, preset=args.preset, show_progress=show, force=args.force)
     frames = sum(s["frames"] for s in manifest["sequences"].values())
     print(f"      {len(manifest['sequences'])} sequences, {frames} frames")
-    timings["preprocessing_seconds"] = round(time.perf_counter() - started, 2)
+    timed("preprocessing", started, skipped_if_done=True)
 
-    for number, stage in enumerate(PENDING_STAGES, start=3):
-        print(f"[{number}/5] {stage}: not implemented yet, skipped")
-    (out / "timings.json").write_text(json.dumps(timings, indent=2))
+    for method in methods:
+        started = time.perf_counter()
+        print(f"[3/{NUM_STAGES}] training {method}", flush=True)
+        if _train_method(cache, out / "train" / method, settings, method, args.resume, show):
+            timed(f"training {method}", started)
+
+    evaluation = dataclasses.replace(EVALUATION_PRESETS["quick"], **settings["evaluation"])
+    registrations, skipped = _registrations(cache)
+    if skipped:
+        warnings.warn(f"volume-change metric skipped: {skipped}", stacklevel=1)
+    scan_fractions = None
+    for method in methods:
+        path = out / "eval" / f"{method}.json"
+        if path.exists():
+            print(f"[4/{NUM_STAGES}] evaluating {method}: done before, {path}")
+            continue
+        started = time.perf_counter()
+        print(f"[4/{NUM_STAGES}] evaluating {method}", flush=True)
+        if registrations is not None and scan_fractions is None:
+            offsets = cube_offsets(evaluation.seed, evaluation.cube_points, evaluation.cube_size)
+            scan_fractions = ScanFractions(cache, registrations, offsets)
+        _evaluate_method(cache, out, settings, method, evaluation, scan_fractions, show)
+        timed(f"evaluation {method}", started)
+
+    started = time.perf_counter()
+    print(f"[5/{NUM_STAGES}] report", flush=True)
+    results = {name: {} for name in report.SETS}
+    for method in methods:
+        scores = json.loads((out / "eval" / f"{method}.json").read_text())
+        for name in report.SETS:
+            results[name][PAPER_NAMES[method]] = scores[name]
+    _render(cache, out, methods, evaluation)
+    timed("report", started)
+    report_settings = {**settings, "methods": methods, "volume_change_skipped": skipped, "timings": timings}
+    report.write_results(out, results, report_settings)
+    print((out / "results.md").read_text())
+    print(f"results in {out / 'results.md'}, {out / 'results.json'}, {out / 'error_vs_rollout.png'}, {out / 'renders'}")
     return 0
+
+
+def _train_config(settings: dict, method: str):
+    return preset_config(settings["preset"], method=method, stage1_steps=settings["stage1_steps"],
+                         stage2_steps=settings["stage2_steps"])
+
+
+def _train_method(cache, run_dir: Path, settings: dict, method: str, resume: bool, show: bool) -> bool:
+    """Trains one method unless its run is finished; True when it trained."""
+    config = _train_config(settings, method)
+    if (run_dir / "config.json").exists():
+        checkpoints = Checkpoints(run_dir)
+        step = checkpoints.latest_step()
+        checkpoints.close()
+        if step == config.total_steps:
+            print(f"      finished before ({step} steps): {run_dir}")
+            return False
+        if not resume:
+            raise ValueError(f"the training of {method} in {run_dir} stopped at step {step} of "
+                             f"{config.total_steps}; pass --resume to continue it")
+    state = train(cache, run_dir, config, resume=resume, show_progress=show)
+    print(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
+    return True
+
+
+def _restore(cache, run_dir: Path, settings: dict, method: str):
+    config = _train_config(settings, method)
+    data = load_training_data(cache, config)
+    checkpoints = Checkpoints(run_dir)
+    if checkpoints.latest_step() != config.total_steps:
+        raise ValueError(f"{run_dir} holds no finished training of {method}")
+    state = checkpoints.restore(init_state(config, data.context))
+    checkpoints.close()
+    return config.model_config(), state.params, data.context
+
+
+def _registrations(cache):
+    manifest = load_manifest(cache)
+    names = [name for split in report.SETS for name, _, _ in manifest["split"].get(split, [])]
+    return load_registrations(cache, names)
+
+
+def _evaluate_method(cache, out: Path, settings: dict, method: str, evaluation, scan_fractions, show: bool):
+    """Scores one method on both sets; writes eval/<method>.json and its render meshes."""
+    config, params, context = _restore(cache, out / "train" / method, settings, method)
+    keep = None if scan_fractions is None else np.asarray(context.extremity) < 0.5
+    scores, meshes = {}, {}
+    for split in report.SETS:
+        started = time.perf_counter()
+        total = count_scored(cache, split, config, evaluation)
+        sequences = []
+        with tqdm(total=total, desc=f"{method} {split}", unit="mesh", disable=not show) as bar:
+            for name, first, stop in evaluation_ranges(cache, split):
+                result = evaluate_sequence(params, context, config, cache, name, first, stop, evaluation,
+                                           scan_fractions, keep, keep_meshes=True, progress=bar)
+                sequences.append(result)
+                for (start, step), mesh in result.meshes.items():
+                    meshes[f"{split}/{name}/{start}/{step}"] = mesh
+        scores[split] = {**summarise(sequences, evaluation), "seconds": round(time.perf_counter() - started, 1),
+                         "query_ratio": round(sum(s.queries for s in sequences)
+                                              / max(1, sum(s.dense_queries for s in sequences)), 4)}
+    gif = _rollout_meshes(cache, config, params, context, evaluation, show)
+    (out / "eval").mkdir(parents=True, exist_ok=True)
+    _save_meshes(out / "eval" / f"{method}-meshes.npz", {**meshes, **gif})
+    report._write_text(out / "eval" / f"{method}.json", json.dumps(scores, indent=2))
+
+
+def _gif_start(cache, config, evaluation):
+    """The extrapolation rollout shown as a GIF: the first start of the first sequence."""
+    name, first, stop = evaluation_ranges(cache, "extrapolation")[0]
+    history = max(config.pose_frames - 1, config.history)
+    starts = first + start_frames(stop - first, history, evaluation.horizon, evaluation.every)
+    return name, (int(starts[0]) if len(starts) else None)
+
+
+def _rollout_meshes(cache, config, params, context, evaluation, show: bool) -> dict:
+    """Meshes of every step of the GIF's rollout, keyed 'gif/<sequence>/<start>/<step>'."""
+    name, start = _gif_start(cache, config, evaluation)
+    if start is None:
+        return {}
+    arrays = load_sequence_arrays(cache, name)
+    inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
+                            config, evaluation.horizon)
+    predicted, reference = jax.jit(rollout, static_argnums=(2, 4))(params, context, config, inputs,
+                                                                  evaluation.horizon)
+    meshes = {}
+    for step in tqdm(range(1, evaluation.horizon + 1), desc="rollout GIF", unit="mesh", disable=not show):
+        mesh = predicted_mesh(params, context, config, evaluation, inputs, predicted, reference, 0, step)
+        meshes[f"gif/{name}/{start}/{step}"] = (mesh.vertices, mesh.faces)
+    return meshes
+
+
+def _save_meshes(path: Path, meshes: dict) -> None:
+    arrays = {}
+    for key, (vertices, faces) in meshes.items():
+        arrays[f"{key}/vertices"], arrays[f"{key}/faces"] = vertices, faces
+    with formats.atomic_path(path) as temporary:
+        with open(temporary, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+
+def _load_meshes(path: Path) -> dict:
+    with np.load(path) as data:
+        keys = {k.rsplit("/", 1)[0] for k in data.files}
+        return {k: (data[f"{k}/vertices"], data[f"{k}/faces"]) for k in keys}
+
+
+def _render(cache, out: Path, methods, evaluation) -> None:
+    """renders/<set>_<sequence>_frame<t>.png for the first start's reported steps, and
+    renders/rollout_<method>.gif."""
+    manifest = load_manifest(cache)
+    body = load_subject_body(manifest["data_root"], manifest["subject"]).model
+    faces = np.asarray(body.faces)
+    pose_body = jax.jit(lambda pose: lbs(body, pose).vertices)
+    meshes = {method: _load_meshes(out / "eval" / f"{method}-meshes.npz") for method in methods}
+    renders = out / "renders"
+    renders.mkdir(parents=True, exist_ok=True)
+
+    def fitted(name, t):
+        poses = load_sequence_arrays(cache, name)["poses"]
+        return np.asarray(pose_body(jnp.asarray(poses[t]))), faces
+
+    keys = sorted({k for m in meshes.values() for k in m if not k.startswith("gif/")})
+    shown_steps = {str(s) for s in (evaluation.steps[0], evaluation.steps[len(evaluation.steps) // 2],
+                                    evaluation.steps[-1])}
+    for key in keys:
+        split, name, start, step = key.split("/")
+        if step not in shown_steps:
+            continue
+        t = int(start) + int(step) - 1
+        predictions = {PAPER_NAMES[m]: meshes[m][key] for m in methods if key in meshes[m]}
+        report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{int(step):02d}.png",
+                                 simplified_scan(cache, name, t), predictions, fitted(name, t),
+                                 f"{name} frame {t}, rollout step {step}")
+    for method in methods:
+        gif = sorted((k for k in meshes[method] if k.startswith("gif/")), key=lambda k: int(k.rsplit("/", 1)[1]))
+        if not gif:
+            continue
+        _, name, start, _ = gif[0].split("/")
+        frames = [int(start) + int(k.rsplit("/", 1)[1]) - 1 for k in gif]
+        report.render_rollout_gif(renders / f"rollout_{method}.gif", [meshes[method][k] for k in gif],
+                                  [simplified_scan(cache, name, t) for t in frames], [fitted(name, t) for t in frames])
 
 
 if __name__ == "__main__":

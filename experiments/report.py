@@ -1,0 +1,143 @@
+"""The experiment's report: results.json, results.md (the paper's Table 1 layout, with the
+paper's own DFaust numbers beside ours), the error-versus-rollout plot and the renders."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from autoavatar_jax.data import formats
+from autoavatar_jax.metrics import closest_distances
+from autoavatar_jax.render import (
+    camera_for,
+    error_colors,
+    plot_error_vs_rollout,
+    render_mesh,
+    save_gif,
+    save_png,
+    side_by_side,
+)
+
+SETS = ("interpolation", "extrapolation")
+METRICS = ("scan_to_pred_mm", "volume_change_mse")
+TABLE_ORDER = ("Pose", "PoseTCN", "Pose+dPose", "Ours")
+
+# Table 1 of the paper (DFaust, 50002 and 50004): mean scan-to-prediction distance (mm) and
+# volume-change MSE after 1..30 rollout steps.
+PAPER_TABLE_1 = {
+    "interpolation": {
+        "Pose": {"scan_to_pred_mm": [4.218, 4.202, 4.075, 4.240, 4.409, 4.426],
+                 "volume_change_mse": [0.01355, 0.01305, 0.01341, 0.01367, 0.01387]},
+        "PoseTCN": {"scan_to_pred_mm": [4.068, 4.118, 4.086, 4.228, 4.405, 4.411],
+                    "volume_change_mse": [0.01364, 0.01323, 0.01350, 0.01399, 0.01416]},
+        "Pose+dPose": {"scan_to_pred_mm": [3.852, 3.841, 3.764, 3.972, 4.164, 4.156],
+                       "volume_change_mse": [0.01288, 0.01247, 0.01273, 0.01311, 0.01321]},
+        "Ours": {"scan_to_pred_mm": [1.569, 1.914, 2.587, 3.627, 4.736, 5.255],
+                 "volume_change_mse": [0.00902, 0.01053, 0.01258, 0.01456, 0.01565]},
+    },
+    "extrapolation": {
+        "Pose": {"scan_to_pred_mm": [4.303, 4.306, 4.308, 4.299, 4.385, 4.398],
+                 "volume_change_mse": [0.01027, 0.01039, 0.01074, 0.01052, 0.01039]},
+        "PoseTCN": {"scan_to_pred_mm": [4.090, 4.091, 4.105, 4.119, 4.233, 4.257],
+                    "volume_change_mse": [0.01020, 0.01038, 0.01064, 0.01040, 0.01029]},
+        "Pose+dPose": {"scan_to_pred_mm": [3.984, 3.991, 4.017, 4.063, 4.162, 4.190],
+                       "volume_change_mse": [0.00992, 0.01014, 0.01048, 0.01029, 0.01013]},
+        "Ours": {"scan_to_pred_mm": [1.150, 1.361, 1.834, 2.689, 3.789, 4.526],
+                 "volume_change_mse": [0.00567, 0.00715, 0.00915, 0.01039, 0.01107]},
+    },
+}
+PAPER_STEPS = {"scan_to_pred_mm": ("1", "2", "4", "8", "16", "30"), "volume_change_mse": ("2", "4", "8", "16", "30")}
+TITLES = {"scan_to_pred_mm": "Scan-to-prediction distance (mm, lower is better)",
+          "volume_change_mse": "Mean squared error of volume change (lower is better)"}
+
+
+def _ordered(methods) -> list[str]:
+    return sorted(methods, key=lambda m: TABLE_ORDER.index(m) if m in TABLE_ORDER else len(TABLE_ORDER))
+
+
+def _cell(value, metric: str) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.3f}" if metric == "scan_to_pred_mm" else f"{value:.5f}"
+
+
+def markdown_tables(results: dict, settings: dict) -> str:
+    """Both metrics' tables, each set's rows ours then the paper's, as Markdown."""
+    lines = [f"# DFaust experiment: subject {settings['subject']}, preset {settings['preset']}", ""]
+    source = "the built-in synthetic subject" if settings["data_root"] is None else settings["data_root"]
+    counts = ", ".join(f"{name}: {next(iter(results[name].values()))['starts']} starts"
+                       for name in SETS if results.get(name))
+    lines += [f"Data: {source}. Every {settings['evaluation']['every']}th frame of each evaluation sequence "
+              f"starts a rollout; errors are averaged over starts ({counts}).", ""]
+    for metric in METRICS:
+        lines += [f"## {TITLES[metric]}", ""]
+        if metric == "volume_change_mse" and settings.get("volume_change_skipped"):
+            lines += [f"Skipped: {settings['volume_change_skipped']}.", ""]
+        steps = [str(s) for s in settings["evaluation"]["steps"] if metric == "scan_to_pred_mm" or s >= 2]
+        lines += ["| set | method | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
+        for name in SETS:
+            for method in _ordered(results.get(name, {})):
+                values = (results[name][method].get(metric) or {})
+                lines.append(f"| {name} | **{method}** (this run) | "
+                             + " | ".join(_cell(values.get(s), metric) for s in steps) + " |")
+            for method in _ordered(PAPER_TABLE_1[name]):
+                paper = dict(zip(PAPER_STEPS[metric], PAPER_TABLE_1[name][method][metric]))
+                lines.append(f"| {name} | {method} (paper, real DFaust) | "
+                             + " | ".join(_cell(paper.get(s), metric) for s in steps) + " |")
+        lines.append("")
+    lines += ["Rows marked *paper* are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, "
+              "full training); they are there for scale, not as a like-for-like comparison.", ""]
+    timings = settings.get("timings", {})
+    if timings:
+        lines += ["## Wall time per stage (s)", "", "| stage | seconds |", "|---|---|"]
+        lines += [f"| {stage} | {seconds:.1f} |" for stage, seconds in timings.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_results(out: Path, results: dict, settings: dict) -> None:
+    """results.json, results.md and error_vs_rollout.png."""
+    record = {**results, "settings": settings, "paper_table_1": PAPER_TABLE_1}
+    _write_text(out / "results.json", json.dumps(record, indent=2))
+    _write_text(out / "results.md", markdown_tables(results, settings))
+    plot_error_vs_rollout(results, out / "error_vs_rollout.png")
+
+
+def _write_text(path: Path, text: str) -> None:
+    with formats.atomic_path(path) as temporary, open(temporary, "w") as f:
+        f.write(text)
+
+
+def _soft_tissue_colors(vertices, body_vertices, body_faces, vmax: float) -> np.ndarray:
+    """Vertex colours (V,3) by distance to the fitted body, light yellow (on it) to red (vmax
+    off it): where the soft tissue sits, light enough that the shading still shows its shape."""
+    return error_colors(closest_distances(vertices, body_vertices, body_faces), vmax, cmap="YlOrRd")
+
+
+def render_comparison(path: Path, scan, predictions: dict, body, label: str, vmax: float = 0.02) -> None:
+    """One PNG: the scan then each method's prediction of the same frame, coloured by
+    distance to the fitted body (vmax metres saturates)."""
+    meshes = [scan] + list(predictions.values())
+    camera = camera_for([m[0] for m in meshes if len(m[0])])
+    images = [render_mesh(scan[0], scan[1], camera)]
+    images += [render_mesh(v, f, camera, vertex_colors=_soft_tissue_colors(v, *body, vmax) if len(v) else None)
+               for v, f in predictions.values()]
+    labels = [f"scan ({label})"] + [f"{m} (colour: 0-{vmax * 1000:.0f} mm off the body)" if i == 0 else m
+                                    for i, m in enumerate(predictions)]
+    save_png(path, side_by_side(images, labels))
+
+
+def render_rollout_gif(path: Path, meshes: list, scans: list, bodies: list, fps: float = 10.0,
+                       vmax: float = 0.02) -> None:
+    """A GIF of one rollout: per frame the scan beside the prediction coloured by its distance
+    to the fitted body, one camera for the whole sequence."""
+    camera = camera_for([v for v, _ in scans] + [v for v, _ in meshes if len(v)])
+    frames = []
+    for step, ((v, f), scan, body) in enumerate(zip(meshes, scans, bodies), start=1):
+        colors = _soft_tissue_colors(v, *body, vmax) if len(v) else None
+        frames.append(side_by_side([render_mesh(scan[0], scan[1], camera),
+                                    render_mesh(v, f, camera, vertex_colors=colors)],
+                                   ["scan", f"prediction, step {step} (colour: 0-{vmax * 1000:.0f} mm off the body)"]))
+    save_gif(path, frames, fps=fps)
