@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -147,14 +145,6 @@ def height_errors(predicted, truth, h_min: float):
     crossing; predicted, truth (S,K,N). A cheap diagnostic beside the mesh metrics."""
     valid = truth > h_min
     return jnp.sum(jnp.abs(predicted - truth) * valid, axis=(0, 2)) / jnp.maximum(jnp.sum(valid, axis=(0, 2)), 1)
-
-
-def load_run_record(run_dir) -> dict:
-    """RUN/config.json, with a clear error when the directory holds no run."""
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: {run_dir} is not a training run (python -m autoavatar_jax.train)")
-    return json.loads(path.read_text())
 
 
 def evaluation_ranges(cache_dir, split: str) -> list[tuple[str, int, int]]:

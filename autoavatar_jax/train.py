@@ -47,7 +47,7 @@ from autoavatar_jax.model.autoavatar import (
     encode_heights,
     frame_sdf,
 )
-from autoavatar_jax.model.losses import igr_loss
+from autoavatar_jax.model.losses import LossWeights, igr_loss
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +72,7 @@ class TrainConfig:
     body_prior: bool = False
     neighbours: int = 20
     decoder_hidden: int = 128
+    surface_weight: float = 1.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -82,6 +83,9 @@ class TrainConfig:
         return ModelConfig(method=self.method, uv_resolution=self.uv_resolution, history=self.history,
                            body_prior=self.body_prior, neighbours=self.neighbours,
                            decoder_hidden=self.decoder_hidden)
+
+    def loss_weights(self) -> LossWeights:
+        return LossWeights(surface=self.surface_weight)
 
     @property
     def total_steps(self) -> int:
@@ -160,13 +164,13 @@ def _frame(net, params, context, model_config, heights, poses):
     return frame_sdf(decoder_of(net, params), context, features, poses[-1], model_config)
 
 
-def _window_frame(net, params, context, window, model_config, heights, r):
+def _window_frame(net, params, context, window, model_config, heights, r, weights: LossWeights):
     """Rollout step r of a window: the predicted frame's SDF and its IGR loss (loss, terms)."""
     poses = jax.lax.dynamic_slice_in_dim(window.poses, r, model_config.pose_frames)
     sdf = _frame(net, params, context, model_config, heights, poses)
     loss, terms = igr_loss(
         sdf, window.surface_points[r], window.surface_normals[r],
-        window.perturbed_points[r], window.uniform_points[r],
+        window.perturbed_points[r], window.uniform_points[r], weights,
     )
     return sdf, poses, loss, terms
 
@@ -177,12 +181,13 @@ def rollout_histories(params, context: BodyContext, window, config: TrainConfig,
     replacing the oldest heights. A `lax.scan` over the first R-1 steps; not differentiated."""
     model_config = config.model_config()
     net = AutoAvatar(model_config)
+    weights = config.loss_weights()
     history = window.heights[-model_config.history :]
     if not model_config.uses_heights or rollout == 1:
         return jnp.broadcast_to(history, (rollout,) + history.shape)
 
     def step(heights, r):
-        sdf, poses, _, _ = _window_frame(net, params, context, window, model_config, heights, r)
+        sdf, poses, _, _ = _window_frame(net, params, context, window, model_config, heights, r, weights)
         predicted = encode_heights(context, sdf, poses[-1], model_config)
         return jnp.concatenate([heights[1:], predicted[None]], axis=0), heights
 
@@ -204,9 +209,10 @@ def rollout_loss(params, context: BodyContext, window, config: TrainConfig, roll
     """
     model_config = config.model_config()
     net = AutoAvatar(model_config)
+    weights = config.loss_weights()
 
     def frame_loss(heights, r):
-        _, _, loss, terms = _window_frame(net, params, context, window, model_config, heights, r)
+        _, _, loss, terms = _window_frame(net, params, context, window, model_config, heights, r, weights)
         return loss, terms
 
     if not config.differentiable_rollout:
@@ -217,7 +223,7 @@ def rollout_loss(params, context: BodyContext, window, config: TrainConfig, roll
         return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 
     def step(heights, r):
-        sdf, poses, loss, terms = _window_frame(net, params, context, window, model_config, heights, r)
+        sdf, poses, loss, terms = _window_frame(net, params, context, window, model_config, heights, r, weights)
         if model_config.uses_heights:
             predicted = encode_heights(context, sdf, poses[-1], model_config)
             heights = jnp.concatenate([heights[1:], predicted[None]], axis=0)
@@ -415,6 +421,34 @@ def train(cache_dir, run_dir, config: TrainConfig, resume: bool = False, show_pr
     return state
 
 
+def config_from_record(record: dict) -> TrainConfig:
+    """The TrainConfig a RUN/config.json records (lists back to tuples)."""
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in record["train"].items() if k in fields})
+
+
+def load_run(run_dir, cache_dir=None, finished: bool = True):
+    """A trained run: (TrainConfig, params, BodyContext) from RUN/config.json and its last
+    checkpoint. cache_dir defaults to the cache it was trained on (it provides the body);
+    finished refuses a run whose training stopped early."""
+    run_dir = Path(run_dir)
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: {run_dir} is not a training run (python -m autoavatar_jax.train)")
+    record = json.loads(path.read_text())
+    config = config_from_record(record)
+    data = load_training_data(record["cache"] if cache_dir is None else cache_dir, config)
+    checkpoints = Checkpoints(run_dir)
+    step = checkpoints.latest_step()
+    if step is None or (finished and step != config.total_steps):
+        checkpoints.close()
+        raise ValueError(f"{run_dir} holds no finished training: its last checkpoint is at step {step} of "
+                         f"{config.total_steps}; continue it with --resume")
+    state = checkpoints.restore(init_state(config, data.context))
+    checkpoints.close()
+    return config, state.params, data.context
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m autoavatar_jax.train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -427,6 +461,7 @@ def main(argv=None) -> int:
     parser.add_argument("--uv-resolution", type=int, default=None)
     parser.add_argument("--learning-rate", type=float, default=None, help="stage 1 Adam rate")
     parser.add_argument("--finetune-learning-rate", type=float, default=None, help="stage 2 Adam rate")
+    parser.add_argument("--surface-weight", type=float, default=None, help="weight of the mean |f| loss term")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--differentiable-rollout", action="store_true",
                         help="back-propagate through the height encoding of the rollout")
@@ -437,7 +472,7 @@ def main(argv=None) -> int:
         config = preset_config(
             args.preset, method=args.method, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
             uv_resolution=args.uv_resolution, seed=args.seed, learning_rate=args.learning_rate,
-            finetune_learning_rate=args.finetune_learning_rate,
+            finetune_learning_rate=args.finetune_learning_rate, surface_weight=args.surface_weight,
             differentiable_rollout=args.differentiable_rollout or None,
         )
         state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet)

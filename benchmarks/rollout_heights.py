@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,25 +24,13 @@ from autoavatar_jax.data.prepare import load_sequence_arrays
 from autoavatar_jax.evaluate import (
     evaluation_ranges,
     height_errors,
-    load_run_record,
     rollout,
     rollout_inputs,
     start_frames,
     step_sdf,
 )
 from autoavatar_jax.model.autoavatar import encode_heights
-from autoavatar_jax.train import Checkpoints, TrainConfig, init_state, load_training_data
-
-
-def restore(run_dir, cache_dir):
-    record = load_run_record(run_dir)
-    train = record["train"]
-    config = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in train.items()})
-    data = load_training_data(cache_dir, config)
-    checkpoints = Checkpoints(Path(run_dir))
-    state = checkpoints.restore(init_state(config, data.context))
-    checkpoints.close()
-    return config, state, data.context
+from autoavatar_jax.train import load_run
 
 
 def main():
@@ -55,7 +42,7 @@ def main():
     args = parser.parse_args()
     report = {}
     for run in args.runs:
-        config, state, context = restore(run, args.cache)
+        config, params, context = load_run(run, args.cache)
         model_config = config.model_config()
         roll = jax.jit(rollout, static_argnums=(2, 4))
 
@@ -79,9 +66,9 @@ def main():
                 firsts = start + start_frames(stop - start, model_config.pose_frames - 1, horizon=args.horizon)
                 firsts = firsts[: args.max_starts]
                 inputs = rollout_inputs(poses, heights, firsts, model_config, args.horizon)
-                predicted, reference = roll(state.params, context, model_config, inputs, args.horizon)
+                predicted, reference = roll(params, context, model_config, inputs, args.horizon)
                 if not model_config.uses_heights:
-                    predicted = heights_of_steps(state.params, inputs.poses, inputs.history, predicted, reference)
+                    predicted = heights_of_steps(params, inputs.poses, inputs.history, predicted, reference)
                 truth = jnp.asarray(np.stack([heights[f : f + args.horizon] for f in firsts]))
                 errors.append(np.asarray(height_errors(predicted, truth, model_config.h_min)) * 1000)
                 body.append(np.asarray(height_errors(jnp.zeros_like(truth), truth, model_config.h_min)) * 1000)

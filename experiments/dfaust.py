@@ -60,7 +60,7 @@ from autoavatar_jax.evaluate import (
 )
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.autoavatar import METHODS, PAPER_NAMES
-from autoavatar_jax.train import Checkpoints, init_state, load_training_data, preset_config, train
+from autoavatar_jax.train import Checkpoints, load_run, preset_config, train
 from experiments import report
 
 DEFAULT_METHODS = ("ours", "pose_dpose", "pose")
@@ -276,14 +276,12 @@ def _train_method(cache, run_dir: Path, settings: dict, method: str, resume: boo
 
 
 def _restore(cache, run_dir: Path, settings: dict, method: str):
-    config = _train_config(settings, method)
-    data = load_training_data(cache, config)
-    checkpoints = Checkpoints(run_dir)
-    if checkpoints.latest_step() != config.total_steps:
-        raise ValueError(f"{run_dir} holds no finished training of {method}")
-    state = checkpoints.restore(init_state(config, data.context))
-    checkpoints.close()
-    return config.model_config(), state.params, data.context
+    config, params, context = load_run(run_dir, cache)
+    expected = _train_config(settings, method)
+    if config != expected:
+        raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
+                         "pass --force to start over")
+    return config.model_config(), params, context
 
 
 def _registrations(cache):
