@@ -277,9 +277,9 @@ class TrainingData:
     body_sha256: str
 
 
-def load_training_data(cache_dir, config: TrainConfig) -> TrainingData:
-    """Loads the cache's training split onto the device and the subject's body, refusing a
-    cache prepared for another body model."""
+def load_context(cache_dir, config: TrainConfig) -> tuple[BodyContext, str]:
+    """The BodyContext of a cache's subject and its body model's sha256, refusing a cache
+    prepared for another body model."""
     manifest = load_manifest(cache_dir)
     body = load_subject_body(manifest["data_root"], manifest["subject"])
     recorded = manifest["body_model"]["sha256"]
@@ -290,10 +290,14 @@ def load_training_data(cache_dir, config: TrainConfig) -> TrainingData:
         )
     uv_path = formats.body_model_paths(manifest["data_root"], body.gender).uv_template
     layout = load_uv_layout(uv_path, body.model.num_vertices)
-    model_config = config.model_config()
-    context = build_context(body.model, layout, model_config)
-    stage1 = load_device_cache(cache_dir, "train", history=model_config.pose_frames - 1, rollout=1)
-    return TrainingData(context, {1: stage1, 2: with_rollout(stage1, config.rollout)}, body.sha256)
+    return build_context(body.model, layout, config.model_config()), body.sha256
+
+
+def load_training_data(cache_dir, config: TrainConfig) -> TrainingData:
+    """Loads the cache's training split onto the device and the subject's body context."""
+    context, body_sha256 = load_context(cache_dir, config)
+    stage1 = load_device_cache(cache_dir, "train", history=config.model_config().pose_frames - 1, rollout=1)
+    return TrainingData(context, {1: stage1, 2: with_rollout(stage1, config.rollout)}, body_sha256)
 
 
 def _state_to_tree(state: TrainState) -> dict:
@@ -437,16 +441,19 @@ def load_run(run_dir, cache_dir=None, finished: bool = True):
         raise FileNotFoundError(f"{path} not found: {run_dir} is not a training run (python -m autoavatar_jax.train)")
     record = json.loads(path.read_text())
     config = config_from_record(record)
-    data = load_training_data(record["cache"] if cache_dir is None else cache_dir, config)
+    context, body_sha256 = load_context(record["cache"] if cache_dir is None else cache_dir, config)
+    if body_sha256 != record["body_sha256"]:
+        raise ValueError(f"{run_dir} was trained on another body model than the cache's")
     checkpoints = Checkpoints(run_dir)
     step = checkpoints.latest_step()
     if step is None or (finished and step != config.total_steps):
         checkpoints.close()
         raise ValueError(f"{run_dir} holds no finished training: its last checkpoint is at step {step} of "
                          f"{config.total_steps}; continue it with --resume")
-    state = checkpoints.restore(init_state(config, data.context))
+    # Only shapes are needed to restore into: no initialisation is compiled.
+    state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, context)))
     checkpoints.close()
-    return config, state.params, data.context
+    return config, state.params, context
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,105 @@
+"""What one evaluation start costs, component by component, as JSON.
+
+python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_leg_jump]
+    [--mesh-resolution 128] [--repeats 2]
+
+For the first start of an evaluation sequence: the 30-step rollout, one marching-cubes mesh
+(and its queries against the dense grid), one inside test of the prediction at the cube points
+around every registration vertex, the scan's inside fractions of one frame, and one
+scan-to-prediction distance. Each is timed after a warm-up call (compile excluded; the compile
+time of the first call is reported apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from autoavatar_jax.data.prepare import load_manifest, load_sequence_arrays, simplified_scan
+from autoavatar_jax.evaluate import (
+    EVALUATION_PRESETS,
+    ScanFractions,
+    load_registrations,
+    predicted_mesh,
+    rollout,
+    rollout_inputs,
+    start_frames,
+    step_points_sdf,
+)
+from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
+from autoavatar_jax.train import load_run
+
+
+def _timed(fn, repeats: int):
+    started = time.perf_counter()
+    result = jax.block_until_ready(fn())
+    first = time.perf_counter() - started
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - started)
+    return result, round(first, 3), round(float(np.median(times)), 3)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", required=True)
+    parser.add_argument("--cache", default=None)
+    parser.add_argument("--sequence", default="one_leg_jump")
+    parser.add_argument("--mesh-resolution", type=int, default=128)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args()
+    train_config, params, context = load_run(args.run, args.cache)
+    cache = args.cache or json.loads(open(f"{args.run}/config.json").read())["cache"]
+    config = train_config.model_config()
+    settings = dataclasses.replace(EVALUATION_PRESETS["quick"], mesh_resolution=args.mesh_resolution)
+    arrays = load_sequence_arrays(cache, args.sequence)
+    history = max(config.pose_frames - 1, config.history)
+    start = int(start_frames(len(arrays["poses"]), history, settings.horizon, settings.every)[0])
+    inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
+                            config, settings.horizon)
+    roll = jax.jit(rollout, static_argnums=(2, 4))
+    (predicted, reference), rollout_first, rollout_seconds = _timed(
+        lambda: roll(params, context, config, inputs, settings.horizon), args.repeats)
+    report = {"method": config.method, "sequence": args.sequence, "start": start,
+              "rollout_30_steps_s": rollout_seconds, "rollout_first_call_s": rollout_first}
+
+    mesh, mesh_first, mesh_seconds = _timed(
+        lambda: predicted_mesh(params, context, config, settings, inputs, predicted, reference, 0, 8), args.repeats)
+    report.update(mesh_s=mesh_seconds, mesh_first_call_s=mesh_first, mesh_faces=int(len(mesh.faces)),
+                  mesh_query_ratio=round(mesh.queries / mesh.dense_queries, 4))
+    scan_vertices, _ = simplified_scan(cache, args.sequence, start + 7)
+    _, _, distance_seconds = _timed(lambda: scan_to_prediction_mm(scan_vertices, mesh.vertices, mesh.faces),
+                                    args.repeats)
+    report.update(scan_to_prediction_s=distance_seconds, scan_vertices=int(len(scan_vertices)))
+
+    registrations, skipped = load_registrations(cache, [args.sequence])
+    if registrations is None:
+        report["volume_change"] = f"skipped: {skipped}"
+    else:
+        offsets = cube_offsets(settings.seed, settings.cube_points, settings.cube_size)
+        centers = jnp.asarray(registrations[args.sequence][start + 7], jnp.float32)
+        points = (centers[:, None, :] + jnp.asarray(offsets, jnp.float32)[None]).reshape(-1, 3)
+        inside = jax.jit(lambda a, p: step_points_sdf(config)(a, p) < 0)
+        step_args = (params, context, inputs.poses[0], inputs.history[0], predicted[0], reference[0],
+                     jnp.asarray(8, jnp.int32))
+        _, inside_first, inside_seconds = _timed(lambda: inside(step_args, points), args.repeats)
+        scan = ScanFractions(cache, registrations, offsets)
+        started = time.perf_counter()
+        scan(args.sequence, start + 7)
+        report.update(prediction_inside_test_s=inside_seconds, prediction_inside_first_call_s=inside_first,
+                      inside_points=int(points.shape[0]),
+                      scan_inside_fractions_s=round(time.perf_counter() - started, 3))
+    report["frames_in_cache"] = sum(s["frames"] for s in load_manifest(cache)["sequences"].values())
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
