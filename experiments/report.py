@@ -87,7 +87,7 @@ def markdown_tables(results: dict, settings: dict) -> str:
                 lines.append(f"| {name} | {method} (paper, real DFaust) | "
                              + " | ".join(_cell(paper.get(s), metric) for s in steps) + " |")
         lines.append("")
-    lines += ["Rows marked *paper* are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, "
+    lines += ["Rows marked 'paper' are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, "
               "full training); they are there for scale, not as a like-for-like comparison.", ""]
     timings = settings.get("timings", {})
     if timings:
