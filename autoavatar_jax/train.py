@@ -73,6 +73,9 @@ class TrainConfig:
     neighbours: int = 20
     decoder_hidden: int = 128
     surface_weight: float = 1.0
+    normal_weight: float = 1.0
+    eikonal_weight: float = 1.0
+    off_surface_weight: float = 0.1
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -85,7 +88,8 @@ class TrainConfig:
                            decoder_hidden=self.decoder_hidden)
 
     def loss_weights(self) -> LossWeights:
-        return LossWeights(surface=self.surface_weight)
+        return LossWeights(surface=self.surface_weight, normal=self.normal_weight, eikonal=self.eikonal_weight,
+                           off_surface=self.off_surface_weight)
 
     @property
     def total_steps(self) -> int:

@@ -126,7 +126,7 @@ def test_overfits_a_two_frame_window(tiny_cache):
     from autoavatar_jax.data.prepare import load_sequence_arrays
 
     config = dataclasses.replace(
-        TINY, stage1_steps=80, stage2_steps=0, learning_rate=1e-3, stage1_points=(256, 256, 64)
+        TINY, stage1_steps=150, stage2_steps=0, learning_rate=1e-3, stage1_points=(256, 256, 64)
     )
     data = load_training_data(tiny_cache, config)
     arrays = {k: np.asarray(v) for k, v in load_sequence_arrays(tiny_cache, "jumping_jacks").items()}
