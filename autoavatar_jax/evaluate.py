@@ -121,6 +121,10 @@ def rollout(params, context: BodyContext, config: ModelConfig, inputs: RolloutIn
     return jax.vmap(one)(inputs.poses, inputs.history)
 
 
+# The config and horizon are static: one compilation per method and number of starts.
+jitted_rollout = jax.jit(rollout, static_argnums=(2, 4))
+
+
 def step_history(history, predicted, step):
     """The height history (T,N) that rollout step `step` (1-based, int or traced) reads:
     ground truth history (T,N) followed by predictions (K,N), the T frames before the step's
@@ -309,7 +313,7 @@ def evaluate_sequence(params, context: BodyContext, config: ModelConfig, cache_d
     if len(starts) == 0:
         return SequenceScores(name, starts, distance, volume, meshes, 0, 0)
     inputs = rollout_inputs(poses, heights, starts, config, settings.horizon)
-    predicted, reference = _rollout(params, context, config, inputs, settings.horizon)
+    predicted, reference = jitted_rollout(params, context, config, inputs, settings.horizon)
     inside = _inside_test(config)
     offsets = None if scan_fractions is None else jnp.asarray(scan_fractions.offsets, jnp.float32)
     for s, start in enumerate(starts):
@@ -338,8 +342,6 @@ def evaluate_sequence(params, context: BodyContext, config: ModelConfig, cache_d
                 volume[s, j] = volume_change_mse(np.stack([scan_a, scan_b]), np.stack([pred_a, pred_b]), keep)
     return SequenceScores(name, starts, distance, volume, meshes, queries, dense)
 
-
-_rollout = jax.jit(rollout, static_argnums=(2, 4))
 
 
 def count_scored(cache_dir, split: str, config: ModelConfig, settings: EvaluationSettings) -> int:

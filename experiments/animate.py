@@ -56,8 +56,8 @@ from autoavatar_jax.data import formats, motions
 from autoavatar_jax.evaluate import (
     EVALUATION_PRESETS,
     RolloutInputs,
+    jitted_rollout,
     predicted_mesh,
-    rollout,
     step_sdf,
 )
 from autoavatar_jax.meshing import MeshResult
@@ -251,14 +251,12 @@ def motion_inputs(poses, first: int, config: ModelConfig, num_vertices: int, his
     return RolloutInputs(jnp.asarray(padded[first:][None]), jnp.asarray(history, jnp.float32)[None])
 
 
-_rollout = jax.jit(rollout, static_argnums=(2, 4))
-
 
 def predict_segment(run: Run, poses, first: int = 0, history=None) -> Segment:
     """`run`'s rollout over frames first .. L-1 of poses (L,75), reading history (T,N)
     before `first` ('ours') or none."""
     inputs = motion_inputs(poses, first, run.config, run.context.body.num_vertices, history)
-    predicted, reference = _rollout(run.params, run.context, run.config, inputs, len(poses) - first)
+    predicted, reference = jitted_rollout(run.params, run.context, run.config, inputs, len(poses) - first)
     return Segment(run, first, inputs, predicted, reference)
 
 

@@ -51,9 +51,9 @@ from autoavatar_jax.evaluate import (
     count_scored,
     evaluate_sequence,
     evaluation_ranges,
+    jitted_rollout,
     load_registrations,
     predicted_mesh,
-    rollout,
     rollout_inputs,
     start_frames,
     summarise,
@@ -168,7 +168,7 @@ def _claim(out: Path, settings: dict, force: bool) -> None:
             for stale in out.glob("cache-*"):
                 shutil.rmtree(stale, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
-    report._write_text(path, json.dumps(settings, indent=2))
+    report.write_text(path, json.dumps(settings, indent=2))
 
 
 def run(args) -> int:
@@ -190,7 +190,7 @@ def run(args) -> int:
         if skipped_if_done and stage in timings:
             return
         timings[stage] = round(time.perf_counter() - started, 2)
-        report._write_text(timings_path, json.dumps(timings, indent=2))
+        report.write_text(timings_path, json.dumps(timings, indent=2))
 
     started = time.perf_counter()
     if args.data_root is None:
@@ -312,7 +312,7 @@ def _evaluate_method(cache, out: Path, settings: dict, method: str, evaluation, 
     gif = _rollout_meshes(cache, config, params, context, evaluation, show)
     (out / "eval").mkdir(parents=True, exist_ok=True)
     _save_meshes(out / "eval" / f"{method}-meshes.npz", {**meshes, **gif})
-    report._write_text(out / "eval" / f"{method}.json", json.dumps(scores, indent=2))
+    report.write_text(out / "eval" / f"{method}.json", json.dumps(scores, indent=2))
 
 
 def _gif_start(cache, config, evaluation):
@@ -331,8 +331,7 @@ def _rollout_meshes(cache, config, params, context, evaluation, show: bool) -> d
     arrays = load_sequence_arrays(cache, name)
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
                             config, evaluation.horizon)
-    predicted, reference = jax.jit(rollout, static_argnums=(2, 4))(params, context, config, inputs,
-                                                                  evaluation.horizon)
+    predicted, reference = jitted_rollout(params, context, config, inputs, evaluation.horizon)
     meshes = {}
     for step in tqdm(range(1, evaluation.horizon + 1), desc="rollout GIF", unit="mesh", disable=not show):
         mesh = predicted_mesh(params, context, config, evaluation, inputs, predicted, reference, 0, step)

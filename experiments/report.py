@@ -100,12 +100,12 @@ def markdown_tables(results: dict, settings: dict) -> str:
 def write_results(out: Path, results: dict, settings: dict) -> None:
     """results.json, results.md and error_vs_rollout.png."""
     record = {**results, "settings": settings, "paper_table_1": PAPER_TABLE_1}
-    _write_text(out / "results.json", json.dumps(record, indent=2))
-    _write_text(out / "results.md", markdown_tables(results, settings))
+    write_text(out / "results.json", json.dumps(record, indent=2))
+    write_text(out / "results.md", markdown_tables(results, settings))
     plot_error_vs_rollout(results, out / "error_vs_rollout.png")
 
 
-def _write_text(path: Path, text: str) -> None:
+def write_text(path: Path, text: str) -> None:
     with formats.atomic_path(path) as temporary, open(temporary, "w") as f:
         f.write(text)
 
