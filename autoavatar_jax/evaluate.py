@@ -18,9 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from autoavatar_jax.body.model import lbs
 from autoavatar_jax.data import formats
-from autoavatar_jax.data.prepare import load_manifest, load_sequence_arrays, simplified_scan
+from autoavatar_jax.data.prepare import load_manifest, load_sequence_arrays, pose_body, simplified_scan
 from autoavatar_jax.meshing import GridSpec, MeshResult, grid_for_box, mesh_sdf
 from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_prediction_mm, volume_change_mse
 from autoavatar_jax.model.autoavatar import (
@@ -274,21 +273,21 @@ class SequenceScores:
 
 
 def _frame_grid(context: BodyContext, pose, settings: EvaluationSettings) -> GridSpec:
-    vertices = np.asarray(_posed_vertices(context.body, jnp.asarray(pose)))
+    vertices = pose_body(context.body, np.asarray(pose)[None])[0][0]
     return grid_for_box(vertices.min(0), vertices.max(0), settings.mesh_resolution, settings.mesh_margin,
                         settings.start_resolution)
 
 
-@jax.jit
-def _posed_vertices(body, pose):
-    return lbs(body, pose).vertices
+def step_args(params, context, inputs: RolloutInputs, predicted, reference, start: int, step: int):
+    """The `step_points_sdf` arguments of rollout step `step` (1-based) of start index `start`."""
+    return (params, context, inputs.poses[start], inputs.history[start], predicted[start], reference[start],
+            jnp.asarray(step, jnp.int32))
 
 
 def predicted_mesh(params, context, config, settings, inputs: RolloutInputs, predicted, reference, start: int,
                    step: int) -> MeshResult:
     """The marching-cubes mesh of rollout step `step` of start index `start` (into inputs)."""
-    args = (params, context, inputs.poses[start], inputs.history[start], predicted[start], reference[start],
-            jnp.asarray(step, jnp.int32))
+    args = step_args(params, context, inputs, predicted, reference, start, step)
     pose = inputs.poses[start, config.pose_frames - 2 + step]
     return mesh_sdf(step_points_sdf(config), args, _frame_grid(context, pose, settings),
                     start_resolution=settings.start_resolution, lipschitz=settings.lipschitz)
@@ -296,12 +295,13 @@ def predicted_mesh(params, context, config, settings, inputs: RolloutInputs, pre
 
 def evaluate_sequence(params, context: BodyContext, config: ModelConfig, cache_dir, name: str, first: int,
                       stop: int, settings: EvaluationSettings, scan_fractions: ScanFractions | None = None,
-                      keep: np.ndarray | None = None, keep_meshes: bool = False, progress=None) -> SequenceScores:
+                      keep: np.ndarray | None = None, mesh_steps: tuple = (), progress=None) -> SequenceScores:
     """Scores the rollouts of one evaluation range [first, stop) of sequence `name`: starts
     every settings.every frames, every start rolled out at once, meshes and metrics only at
     the reported steps. scan_fractions and keep (V,) bool (False on head, hands and feet)
-    enable the volume change. keep_meshes keeps the first start's meshes; progress, a tqdm
-    bar, advances once per (start, step) scored."""
+    enable the volume change. The first start's meshes at mesh_steps are kept (those of
+    unreported steps made from the same rollout); progress, a tqdm bar, advances once per
+    (start, step) scored and per extra mesh."""
     arrays = load_sequence_arrays(cache_dir, name)
     poses, heights = np.asarray(arrays["poses"]), np.asarray(arrays["heights"])
     history = max(config.pose_frames - 1, config.history)
@@ -321,8 +321,7 @@ def evaluate_sequence(params, context: BodyContext, config: ModelConfig, cache_d
         if scan_fractions is not None:
             centers = jnp.asarray(scan_fractions.registrations[name][start : start + settings.horizon], jnp.float32)
             for step in settings.inside_steps:
-                args = (params, context, inputs.poses[s], inputs.history[s], predicted[s], reference[s],
-                        jnp.asarray(step, jnp.int32))
+                args = step_args(params, context, inputs, predicted, reference, s, step)
                 points = (centers[step - 1][:, None, :] + offsets[None]).reshape(-1, 3)
                 flags = np.asarray(inside(args, points)).reshape(-1, len(offsets))
                 fractions[step] = (flags.mean(axis=1), scan_fractions(name, int(start) + step - 1))
@@ -332,8 +331,13 @@ def evaluate_sequence(params, context: BodyContext, config: ModelConfig, cache_d
             if len(mesh.faces):
                 scan_vertices, _ = simplified_scan(cache_dir, name, int(start) + step - 1)
                 distance[s, j] = scan_to_prediction_mm(scan_vertices, mesh.vertices, mesh.faces)
-            if keep_meshes and s == 0:
+            if s == 0 and step in mesh_steps:
                 meshes[int(start), step] = (mesh.vertices, mesh.faces)
+            if progress is not None:
+                progress.update(1)
+        for step in (t for t in mesh_steps if s == 0 and t not in steps):
+            mesh = predicted_mesh(params, context, config, settings, inputs, predicted, reference, s, step)
+            meshes[int(start), step] = (mesh.vertices, mesh.faces)
             if progress is not None:
                 progress.update(1)
         if volume is not None:

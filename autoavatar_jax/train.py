@@ -72,10 +72,7 @@ class TrainConfig:
     body_prior: bool = False
     neighbours: int = 20
     decoder_hidden: int = 128
-    surface_weight: float = 1.0
-    normal_weight: float = 1.0
-    eikonal_weight: float = 1.0
-    off_surface_weight: float = 0.1
+    loss_weights: LossWeights = LossWeights()
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -86,10 +83,6 @@ class TrainConfig:
         return ModelConfig(method=self.method, uv_resolution=self.uv_resolution, history=self.history,
                            body_prior=self.body_prior, neighbours=self.neighbours,
                            decoder_hidden=self.decoder_hidden)
-
-    def loss_weights(self) -> LossWeights:
-        return LossWeights(surface=self.surface_weight, normal=self.normal_weight, eikonal=self.eikonal_weight,
-                           off_surface=self.off_surface_weight)
 
     @property
     def total_steps(self) -> int:
@@ -185,7 +178,7 @@ def rollout_histories(params, context: BodyContext, window, config: TrainConfig,
     replacing the oldest heights. A `lax.scan` over the first R-1 steps; not differentiated."""
     model_config = config.model_config()
     net = AutoAvatar(model_config)
-    weights = config.loss_weights()
+    weights = config.loss_weights
     history = window.heights[-model_config.history :]
     if not model_config.uses_heights or rollout == 1:
         return jnp.broadcast_to(history, (rollout,) + history.shape)
@@ -213,7 +206,7 @@ def rollout_loss(params, context: BodyContext, window, config: TrainConfig, roll
     """
     model_config = config.model_config()
     net = AutoAvatar(model_config)
-    weights = config.loss_weights()
+    weights = config.loss_weights
 
     def frame_loss(heights, r):
         _, _, loss, terms = _window_frame(net, params, context, window, model_config, heights, r, weights)
@@ -432,7 +425,10 @@ def train(cache_dir, run_dir, config: TrainConfig, resume: bool = False, show_pr
 def config_from_record(record: dict) -> TrainConfig:
     """The TrainConfig a RUN/config.json records (lists back to tuples)."""
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    return TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in record["train"].items() if k in fields})
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in record["train"].items() if k in fields}
+    if "loss_weights" in values:
+        values["loss_weights"] = LossWeights(**values["loss_weights"])
+    return TrainConfig(**values)
 
 
 def load_run(run_dir, cache_dir=None, finished: bool = True):
@@ -483,7 +479,8 @@ def main(argv=None) -> int:
         config = preset_config(
             args.preset, method=args.method, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
             uv_resolution=args.uv_resolution, seed=args.seed, learning_rate=args.learning_rate,
-            finetune_learning_rate=args.finetune_learning_rate, surface_weight=args.surface_weight,
+            finetune_learning_rate=args.finetune_learning_rate,
+            loss_weights=None if args.surface_weight is None else LossWeights(surface=args.surface_weight),
             differentiable_rollout=args.differentiable_rollout or None,
         )
         state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet)

@@ -30,6 +30,7 @@ from autoavatar_jax.evaluate import (
     rollout,
     rollout_inputs,
     start_frames,
+    step_args,
     step_points_sdf,
 )
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
@@ -88,9 +89,8 @@ def main():
         centers = jnp.asarray(registrations[args.sequence][start + 7], jnp.float32)
         points = (centers[:, None, :] + jnp.asarray(offsets, jnp.float32)[None]).reshape(-1, 3)
         inside = jax.jit(lambda a, p: step_points_sdf(config)(a, p) < 0)
-        step_args = (params, context, inputs.poses[0], inputs.history[0], predicted[0], reference[0],
-                     jnp.asarray(8, jnp.int32))
-        _, inside_first, inside_seconds = _timed(lambda: inside(step_args, points), args.repeats)
+        arguments = step_args(params, context, inputs, predicted, reference, 0, 8)
+        _, inside_first, inside_seconds = _timed(lambda: inside(arguments, points), args.repeats)
         scan = ScanFractions(cache, registrations, offsets)
         started = time.perf_counter()
         scan(args.sequence, start + 7)

@@ -51,8 +51,9 @@ import trimesh
 from tqdm import tqdm
 
 from autoavatar_jax import render
-from autoavatar_jax.body.model import SMPL_NUM_JOINTS, SMPL_POSE_DIM, BodyModel, lbs
+from autoavatar_jax.body.model import SMPL_NUM_JOINTS, SMPL_POSE_DIM, BodyModel
 from autoavatar_jax.data import formats, motions
+from autoavatar_jax.data.prepare import pose_body
 from autoavatar_jax.evaluate import (
     EVALUATION_PRESETS,
     RolloutInputs,
@@ -316,17 +317,12 @@ def write_ply(path, vertices, faces) -> None:
         trimesh.Trimesh(vertices, faces, process=False).export(tmp, file_type="ply")
 
 
-@jax.jit
-def _posed_body(body, pose):
-    return lbs(body, pose).vertices
-
-
 def render_frames(meshes: list[MeshResult], poses, body: BodyModel, labels: list[str]) -> list[np.ndarray]:
     """One (H,W,3) uint8 picture per mesh, all seen by one camera, each mesh coloured by the
     distance of its vertices to the body posed by its pose (L,75) and labelled (so that no two
     frames are identical and a GIF keeps them all). Empty meshes show the background."""
     faces = np.asarray(body.faces)
-    bodies = [np.asarray(_posed_body(body, jnp.asarray(pose))) for pose in poses]
+    bodies = list(pose_body(body, np.asarray(poses))[0])
     surfaces = [mesh.vertices for mesh in meshes if len(mesh.faces)]
     # With no surface at all, the bodies still give the framing of the (empty) pictures.
     camera = render.camera_for(surfaces or bodies)

@@ -27,17 +27,15 @@ import time
 import warnings
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from autoavatar_jax.body.model import lbs
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.prepare import (
     load_manifest,
     load_sequence_arrays,
     load_subject_body,
+    pose_body,
     prepare_cache,
     simplified_scan,
 )
@@ -51,11 +49,7 @@ from autoavatar_jax.evaluate import (
     count_scored,
     evaluate_sequence,
     evaluation_ranges,
-    jitted_rollout,
     load_registrations,
-    predicted_mesh,
-    rollout_inputs,
-    start_frames,
     summarise,
 )
 from autoavatar_jax.metrics import cube_offsets
@@ -291,52 +285,39 @@ def _registrations(cache):
 
 
 def _evaluate_method(cache, out: Path, settings: dict, method: str, evaluation, scan_fractions, show: bool):
-    """Scores one method on both sets; writes eval/<method>.json and its render meshes."""
+    """Scores one method on both sets; writes eval/<method>.json and the meshes of the renders:
+    the first start of every sequence at the reported steps, and every step of the first
+    extrapolation start (the GIF), all from the evaluation's own rollouts."""
     config, params, context = _restore(cache, out / "train" / method, settings, method)
     keep = None if scan_fractions is None else np.asarray(context.extremity) < 0.5
+    gif_name = _gif_sequence(cache)
+    every_step = tuple(range(1, evaluation.horizon + 1))
     scores, meshes = {}, {}
     for split in report.SETS:
         started = time.perf_counter()
         total = count_scored(cache, split, config, evaluation)
+        if split == "extrapolation":
+            total += len(every_step) - len(evaluation.steps)
         sequences = []
         with tqdm(total=total, desc=f"{method} {split}", unit="mesh", disable=not show) as bar:
             for name, first, stop in evaluation_ranges(cache, split):
+                mesh_steps = every_step if (split, name) == ("extrapolation", gif_name) else evaluation.steps
                 result = evaluate_sequence(params, context, config, cache, name, first, stop, evaluation,
-                                           scan_fractions, keep, keep_meshes=True, progress=bar)
+                                           scan_fractions, keep, mesh_steps=mesh_steps, progress=bar)
                 sequences.append(result)
                 for (start, step), mesh in result.meshes.items():
                     meshes[f"{split}/{name}/{start}/{step}"] = mesh
         scores[split] = {**summarise(sequences, evaluation), "seconds": round(time.perf_counter() - started, 1),
                          "query_ratio": round(sum(s.queries for s in sequences)
                                               / max(1, sum(s.dense_queries for s in sequences)), 4)}
-    gif = _rollout_meshes(cache, config, params, context, evaluation, show)
     (out / "eval").mkdir(parents=True, exist_ok=True)
-    _save_meshes(out / "eval" / f"{method}-meshes.npz", {**meshes, **gif})
+    _save_meshes(out / "eval" / f"{method}-meshes.npz", meshes)
     report.write_text(out / "eval" / f"{method}.json", json.dumps(scores, indent=2))
 
 
-def _gif_start(cache, config, evaluation):
-    """The extrapolation rollout shown as a GIF: the first start of the first sequence."""
-    name, first, stop = evaluation_ranges(cache, "extrapolation")[0]
-    history = max(config.pose_frames - 1, config.history)
-    starts = first + start_frames(stop - first, history, evaluation.horizon, evaluation.every)
-    return name, (int(starts[0]) if len(starts) else None)
-
-
-def _rollout_meshes(cache, config, params, context, evaluation, show: bool) -> dict:
-    """Meshes of every step of the GIF's rollout, keyed 'gif/<sequence>/<start>/<step>'."""
-    name, start = _gif_start(cache, config, evaluation)
-    if start is None:
-        return {}
-    arrays = load_sequence_arrays(cache, name)
-    inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
-                            config, evaluation.horizon)
-    predicted, reference = jitted_rollout(params, context, config, inputs, evaluation.horizon)
-    meshes = {}
-    for step in tqdm(range(1, evaluation.horizon + 1), desc="rollout GIF", unit="mesh", disable=not show):
-        mesh = predicted_mesh(params, context, config, evaluation, inputs, predicted, reference, 0, step)
-        meshes[f"gif/{name}/{start}/{step}"] = (mesh.vertices, mesh.faces)
-    return meshes
+def _gif_sequence(cache) -> str:
+    """The sequence whose first rollout is shown as a GIF: the first extrapolation one."""
+    return evaluation_ranges(cache, "extrapolation")[0][0]
 
 
 def _save_meshes(path: Path, meshes: dict) -> None:
@@ -360,36 +341,38 @@ def _render(cache, out: Path, methods, evaluation) -> None:
     manifest = load_manifest(cache)
     body = load_subject_body(manifest["data_root"], manifest["subject"]).model
     faces = np.asarray(body.faces)
-    pose_body = jax.jit(lambda pose: lbs(body, pose).vertices)
     meshes = {method: _load_meshes(out / "eval" / f"{method}-meshes.npz") for method in methods}
     renders = out / "renders"
     renders.mkdir(parents=True, exist_ok=True)
 
     def fitted(name, t):
         poses = load_sequence_arrays(cache, name)["poses"]
-        return np.asarray(pose_body(jnp.asarray(poses[t]))), faces
+        return pose_body(body, np.asarray(poses[t : t + 1]))[0][0], faces
 
-    keys = sorted({k for m in meshes.values() for k in m if not k.startswith("gif/")})
-    shown_steps = {str(s) for s in (evaluation.steps[0], evaluation.steps[len(evaluation.steps) // 2],
-                                    evaluation.steps[-1])}
+    def step_of(key):
+        return int(key.rsplit("/", 1)[1])
+
+    keys = sorted({k for m in meshes.values() for k in m})
+    shown_steps = {evaluation.steps[0], evaluation.steps[len(evaluation.steps) // 2], evaluation.steps[-1]}
     for key in keys:
         split, name, start, step = key.split("/")
-        if step not in shown_steps:
+        if int(step) not in shown_steps:
             continue
         t = int(start) + int(step) - 1
         predictions = {PAPER_NAMES[m]: meshes[m][key] for m in methods if key in meshes[m]}
         report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{int(step):02d}.png",
                                  simplified_scan(cache, name, t), predictions, fitted(name, t),
                                  f"{name} frame {t}, rollout step {step}")
+    gif_name = _gif_sequence(cache)
     for method in methods:
-        gif = sorted((k for k in meshes[method] if k.startswith("gif/")), key=lambda k: int(k.rsplit("/", 1)[1]))
-        if not gif:
+        gif = sorted((k for k in meshes[method] if k.startswith(f"extrapolation/{gif_name}/")), key=step_of)
+        if len(gif) < evaluation.horizon:
             continue
-        _, name, start, _ = gif[0].split("/")
-        frames = [int(start) + int(k.rsplit("/", 1)[1]) - 1 for k in gif]
+        start = int(gif[0].split("/")[2])
+        frames = [start + step_of(k) - 1 for k in gif]
         report.render_rollout_gif(renders / f"rollout_{method}.gif", [meshes[method][k] for k in gif],
-                                  [simplified_scan(cache, name, t) for t in frames], [fitted(name, t) for t in frames])
-
+                                  [simplified_scan(cache, gif_name, t) for t in frames],
+                                  [fitted(gif_name, t) for t in frames])
 
 if __name__ == "__main__":
     sys.exit(main())
