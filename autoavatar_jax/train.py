@@ -136,16 +136,20 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
     return optax.adam(schedule)
 
 
+@functools.lru_cache(maxsize=16)
+def _jitted_init(model_config: ModelConfig):
+    return jax.jit(AutoAvatar(model_config).init)
+
+
 def init_state(config: TrainConfig, context: BodyContext) -> TrainState:
     """Fresh parameters and optimiser state for the config's model."""
     model_config = config.model_config()
-    net = AutoAvatar(model_config)
     key = jax.random.key(config.seed)
     init_key, stream = jax.random.split(key)
     heights = jnp.zeros((model_config.history, context.body.num_vertices))
     poses = jnp.zeros((model_config.pose_frames, 75))
     queries = jnp.zeros((8, 3))
-    params = jax.jit(net.init)(init_key, context, heights, poses, queries)
+    params = _jitted_init(model_config)(init_key, context, heights, poses, queries)
     return TrainState(
         params=params,
         opt_state=make_optimizer(config).init(params),
@@ -231,11 +235,17 @@ def rollout_loss(params, context: BodyContext, window, config: TrainConfig, roll
     return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 
 
-@functools.lru_cache(maxsize=16)
 def make_train_step(config: TrainConfig, stage: int):
     """The jitted update for stage 1 (rollout 1) or 2 (config.rollout):
-    (state, cache, context) -> (state, metrics). Draws its window on the device. Memoised, so
-    repeated runs of one configuration in a process compile once."""
+    (state, cache, context) -> (state, metrics). Draws its window on the device. Memoised on
+    what the update computes, so runs that differ only in their length after the stage
+    switch, logging, checkpointing, seed or preset name share one compilation."""
+    bookkeeping = dict(preset="", stage2_steps=0, checkpoint_every=1, log_every=1, seed=0)
+    return _train_step(dataclasses.replace(config, **bookkeeping), stage)
+
+
+@functools.lru_cache(maxsize=16)
+def _train_step(config: TrainConfig, stage: int):
     rollout = 1 if stage == 1 else config.rollout
     counts = PointCounts(*(config.stage1_points if stage == 1 else config.stage2_points))
     optimizer = make_optimizer(config)
@@ -384,11 +394,13 @@ def train(cache_dir, run_dir, config: TrainConfig, resume: bool = False, show_pr
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_atomic(run_dir / "config.json", json.dumps(record, indent=2))
 
-    state = init_state(config, data.context)
     checkpoints = Checkpoints(run_dir)
     metrics_path = run_dir / "metrics.jsonl"
     if resume and checkpoints.latest_step() is not None:
-        state = checkpoints.restore(state)
+        # Restored into shapes only: no initialisation is compiled or run.
+        state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, data.context)))
+    else:
+        state = init_state(config, data.context)
     _rewind_metrics(metrics_path, int(state.step))
     steps = {stage: make_train_step(config, stage) for stage in (1, 2)}
     # Committing every input to one device up front: jit keys its executables on whether

@@ -86,6 +86,12 @@ def parse_args(argv=None):
     parser.add_argument("--start-every", type=int, default=START_EVERY, help="frames between rollout starts")
     parser.add_argument("--mesh-resolution", type=int, default=None,
                         help="marching-cubes cells on the longest axis (quick 128, paper 256)")
+    parser.add_argument("--uv-resolution", type=int, default=None,
+                        help="override the preset's UV map size (a multiple of 16)")
+    parser.add_argument("--points", type=str, default=None,
+                        help="override the preset's stage 1 point counts: surface,perturbed,uniform")
+    parser.add_argument("--rollout-points", type=str, default=None,
+                        help="override the preset's stage 2 point counts per rollout step")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser.parse_args(argv)
 
@@ -140,9 +146,24 @@ def _settings(args, subject: str) -> dict:
         "frames": frames,
         "stage1_steps": args.stage1_steps,
         "stage2_steps": args.stage2_steps,
+        "uv_resolution": args.uv_resolution,
+        "stage1_points": _point_counts(args.points, "--points"),
+        "stage2_points": _point_counts(args.rollout_points, "--rollout-points"),
         "evaluation": dataclasses.asdict(evaluation),
     }
     return json.loads(json.dumps(settings))
+
+
+def _point_counts(text: str | None, flag: str) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        counts = [int(c) for c in text.split(",")]
+    except ValueError:
+        counts = []
+    if len(counts) != 3 or min(counts) < 1:
+        raise ValueError(f"{flag} takes three positive counts, surface,perturbed,uniform; got {text!r}")
+    return counts
 
 
 def _claim(out: Path, settings: dict, force: bool) -> None:
@@ -247,8 +268,10 @@ def run(args) -> int:
 
 
 def _train_config(settings: dict, method: str):
+    points = {k: tuple(settings[k]) for k in ("stage1_points", "stage2_points") if settings.get(k)}
     return preset_config(settings["preset"], method=method, stage1_steps=settings["stage1_steps"],
-                         stage2_steps=settings["stage2_steps"])
+                         stage2_steps=settings["stage2_steps"], uv_resolution=settings.get("uv_resolution"),
+                         **points)
 
 
 def _train_method(cache, run_dir: Path, settings: dict, method: str, resume: bool, show: bool) -> bool:

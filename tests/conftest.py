@@ -1,6 +1,43 @@
+"""Session-wide fixtures: the bodies, one tiny synthetic subject, its cache and one tiny
+finished experiment that the training, evaluation, experiment and animation tests all read.
+
+XLA's persistent compilation cache points at a directory of this run only: tests that build
+the same program from different Python functions (a re-traced jit, another module's wrapper)
+then compile it once, and nothing is left behind or read from an earlier run.
+"""
+
+import shutil
+import tempfile
+
+import jax
 import pytest
 
 from autoavatar_jax.body.synthetic import synthetic_body
+
+SEQUENCES = ["jumping_jacks", "chicken_wings", "one_leg_jump"]
+SUBJECT_FRAMES = 12
+# The tiny experiment: the quick preset at the smallest sizes that keep every stage real
+# (a UV map of 16, a few hundred points, both training stages, both metrics, the renders).
+EXPERIMENT_ARGS = [
+    "--methods", "ours,pose", "--stage1-steps", "3", "--stage2-steps", "2", "--uv-resolution", "16",
+    "--points", "64,64,32", "--rollout-points", "32,32,16", "--steps", "1,2", "--start-every", "4",
+    "--mesh-resolution", "32", "--quiet",
+]
+
+_compilation_cache = None
+
+
+def pytest_configure(config):
+    global _compilation_cache
+    _compilation_cache = tempfile.mkdtemp(prefix="autoavatar-xla-cache-")
+    jax.config.update("jax_compilation_cache_dir", _compilation_cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config):
+    if _compilation_cache is not None:
+        shutil.rmtree(_compilation_cache, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
@@ -16,13 +53,42 @@ def small_body():
 
 
 @pytest.fixture(scope="session")
-def tiny_cache(tmp_path_factory, small_body):
-    """A prepared cache of a tiny synthetic subject: 3 sequences of 8 frames, coarse body."""
-    from autoavatar_jax.data.prepare import prepare_cache
+def tiny_subject(tmp_path_factory, small_body):
+    """A DFaust-layout tree of the synthetic subject: 3 sequences of 12 frames, coarse body."""
     from autoavatar_jax.data.synthetic4d import generate_subject
 
-    root = tmp_path_factory.mktemp("tiny-subject")
-    sequences = ["jumping_jacks", "chicken_wings", "one_leg_jump"]
-    generate_subject(root / "data", frames=8, sequences=sequences, body=small_body, show_progress=False)
-    prepare_cache(root / "data", "90001", root / "cache", preset="quick", show_progress=False)
-    return root / "cache"
+    root = tmp_path_factory.mktemp("tiny-subject") / "data"
+    generate_subject(root, frames=SUBJECT_FRAMES, sequences=SEQUENCES, body=small_body, show_progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_experiment_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("tiny-experiment")
+
+
+@pytest.fixture(scope="session")
+def tiny_cache(tiny_subject, tiny_experiment_dir):
+    """The quick-preset cache of the tiny subject, where the tiny experiment expects it."""
+    from autoavatar_jax.data.prepare import prepare_cache
+
+    cache = tiny_experiment_dir / "cache-quick"
+    prepare_cache(tiny_subject, "90001", cache, preset="quick", show_progress=False)
+    return cache
+
+
+@pytest.fixture(scope="session")
+def experiment_args():
+    """The command-line arguments of the tiny experiment, less --data-root and --out."""
+    return list(EXPERIMENT_ARGS)
+
+
+@pytest.fixture(scope="session")
+def tiny_experiment(tiny_subject, tiny_cache, tiny_experiment_dir):
+    """`python -m experiments.dfaust` run to the end on the tiny subject (EXPERIMENT_ARGS):
+    trained 'ours' and 'pose' runs in OUT/train, their scores, the report and renders."""
+    from experiments import dfaust
+
+    args = ["--data-root", str(tiny_subject), "--out", str(tiny_experiment_dir), *EXPERIMENT_ARGS]
+    assert dfaust.main(args) == 0
+    return tiny_experiment_dir

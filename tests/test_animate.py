@@ -9,26 +9,17 @@ from PIL import Image
 
 from autoavatar_jax.data import formats, motions
 from autoavatar_jax.meshing import MeshResult
-from autoavatar_jax.train import load_training_data, preset_config, train
+from autoavatar_jax.train import preset_config
 from experiments import animate
 
 FRAMES = 5
-# Runs of no training steps are finished runs whose body prior already gives a body-shaped
-# surface: what animating needs, without compiling a training step (a minute on 2 cores).
-STEPS = {"stage1_steps": 0, "stage2_steps": 0, "uv_resolution": 16}
 
 
 @pytest.fixture(scope="module")
-def runs(tiny_cache, tmp_path_factory):
-    """Finished 'ours' and 'pose' runs on the tiny subject, siblings as experiments.dfaust
+def runs(tiny_experiment):
+    """The tiny experiment's finished 'ours' and 'pose' runs, siblings as experiments.dfaust
     lays them out."""
-    root = tmp_path_factory.mktemp("animate") / "train"
-    configs = {method: preset_config("quick", method=method, **STEPS) for method in ("ours", "pose")}
-    # Both methods read the same body context and cache: loaded once.
-    data = load_training_data(tiny_cache, configs["pose"])
-    for method, config in configs.items():
-        train(tiny_cache, root / method, config, show_progress=False, data=data)
-    return root
+    return tiny_experiment / "train"
 
 
 def test_aist_pkl_round_trip(tmp_path):

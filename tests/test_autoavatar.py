@@ -4,7 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from autoavatar_jax.body.model import lbs
 from autoavatar_jax.model.autoavatar import (
     METHODS,
     AutoAvatar,
@@ -15,6 +17,7 @@ from autoavatar_jax.model.autoavatar import (
     frame_sdf,
     freeze_extremities,
 )
+from autoavatar_jax.model.decoder import SDFDecoder
 
 
 @pytest.fixture(scope="module")
@@ -34,42 +37,91 @@ def test_config_channels_and_validation():
         ModelConfig(uv_resolution=100)
 
 
+def _live(params, key, scale=1e-2):
+    """params with every leaf perturbed, so zero-initialised layers pass their inputs on."""
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(treedef, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+
+
+# What each method reads, by pose index into its window (the last is the predicted frame's).
+READS = {
+    "ours": ("heights", *range(4)),
+    "pose": (3,),
+    "pose_dpose": tuple(range(4)),
+    "pose_tcn": tuple(range(16)),
+}
+
+
 @pytest.mark.parametrize("method", METHODS)
-def test_every_method_encodes_and_decodes(method, context16, small_body):
+def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body):
+    """With live parameters, each method's features and SDF change with exactly the inputs it
+    reads: heights for 'ours' only, every pose of its window (all 16 for the TCN, the predicted
+    frame's alone for 'pose'); the SDF is finite and the wrong number of poses is refused."""
     model, _ = small_body
     config = ModelConfig(method=method, uv_resolution=16)
     net = AutoAvatar(config)
-    n = model.num_vertices
+    n, frames = model.num_vertices, config.pose_frames
     heights = 0.01 * jax.random.normal(jax.random.key(0), (config.history, n))
-    poses = 0.2 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
-    queries = 0.3 * jax.random.normal(jax.random.key(2), (64, 3))
-    params = jax.jit(net.init)(jax.random.key(3), context16, heights, poses, queries)
-    features = jax.jit(lambda p: net.apply(p, context16, heights, poses, method=AutoAvatar.encode))(params)
-    assert features.shape == (n, 64)
-    sdf = frame_sdf(lambda *a: net.apply(params, *a, method=AutoAvatar.decode), context16, features, poses[-1], config)
-    values = jax.jit(sdf)(queries)
-    assert values.shape == (64,) and np.isfinite(values).all()
+    poses = 0.2 * jax.random.normal(jax.random.key(1), (frames, 75))
+    queries = model.v_template[:: n // 64][:64] + 0.01
+    params = _live(jax.jit(net.init)(jax.random.key(3), context16, heights, poses, queries), jax.random.key(4))
+    # One variant per input: the base, heights moved, then each pose's rotations moved in turn
+    # (joints 1-23, so the root frame and hence the decoder's geometry stay put).
+    bend = jnp.zeros(75).at[6:].set(0.3)
+    variants_h = jnp.stack([heights, heights + 0.01] + [heights] * frames)
+    variants_p = jnp.stack([poses, poses] + [poses.at[i].add(bend) for i in range(frames)])
+
+    @jax.jit
+    def features_and_sdf(h, p):
+        features = net.apply(params, context16, h, p, method=AutoAvatar.encode)
+        # Every variant is decoded in the base pose, so the SDF differs only through features.
+        sdf = frame_sdf(decoder_of(net, params), context16, features, poses[-1], config)
+        return features, sdf(queries)
+
+    features, sdf = jax.vmap(features_and_sdf)(variants_h, variants_p)
+    assert features.shape == (len(variants_h), n, 64) and sdf.shape == (len(variants_h), 64)
+    assert np.isfinite(np.asarray(sdf)).all()
+    names = ["heights", *range(frames)]
+    for i, name in enumerate(names, start=1):
+        reads = name in READS[method]
+        feature_change = float(jnp.abs(features[i] - features[0]).max())
+        sdf_change = float(jnp.abs(sdf[i] - sdf[0]).max())
+        if reads:
+            assert feature_change > 1e-5 and sdf_change > 1e-6, (method, name, feature_change, sdf_change)
+        else:
+            assert feature_change == 0.0 and sdf_change == 0.0, (method, name, feature_change, sdf_change)
     with pytest.raises(ValueError, match="poses per prediction"):
         net.apply(params, context16, heights, poses[:-1], method=AutoAvatar.encode)
 
 
-def test_heights_matter_only_for_ours(context16, small_body):
+def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
+    """Rotating and translating the root alone moves the body rigidly, and so must the SDF:
+    sdf_moved(R q + t) = sdf_rest(q), which needs both the points and the observers' normals
+    taken into the root frame (a world-frame normal would change every cosine)."""
     model, _ = small_body
-    for method, sensitive in (("ours", True), ("pose_dpose", False)):
-        config = ModelConfig(method=method, uv_resolution=16)
-        net = AutoAvatar(config)
-        heights = jnp.zeros((config.history, model.num_vertices))
-        poses = jnp.zeros((config.pose_frames, 75))
-        params = net.init(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
-        # Make the zero-initialised output layer live, so inputs reach the features.
-        leaves, treedef = jax.tree_util.tree_flatten(params)
-        keys = jax.random.split(jax.random.key(1), len(leaves))
-        params = jax.tree_util.tree_unflatten(
-            treedef, [x + 1e-3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)]
-        )
-        encode = lambda h: net.apply(params, context16, h, poses, method=AutoAvatar.encode)  # noqa: E731
-        change = jnp.abs(encode(heights + 0.01) - encode(heights)).max()
-        assert (change > 1e-6) == sensitive, method
+    config = ModelConfig(method="pose", uv_resolution=16)
+    n = model.num_vertices
+    features = jax.random.normal(jax.random.key(0), (n, 64))
+    mlp = SDFDecoder(hidden=config.decoder_hidden)
+    geometry = jnp.zeros((1, config.neighbours))
+    mlp_params = mlp.init(jax.random.key(1), jnp.zeros((1, config.neighbours, 64)), geometry, geometry)
+    decoder = lambda f, d, c: mlp.apply(mlp_params, f, d, c)  # noqa: E731
+    rest = jnp.zeros(75).at[9:].set(0.1 * jax.random.normal(jax.random.key(2), (66,)))
+    rotation = Rotation.from_rotvec([0.5, -1.2, 0.3])
+    moved = rest.at[:3].set(jnp.array([0.2, -0.1, 0.4])).at[3:6].set(jnp.asarray(rotation.as_rotvec(), jnp.float32))
+    # The rigid motion, read off the posed vertices (any convention of lbs' root would do).
+    before, after = (np.asarray(lbs(model, p).vertices, np.float64) for p in (rest, moved))
+    r = rotation.as_matrix()
+    t = after.mean(0) - before.mean(0) @ r.T
+    np.testing.assert_allclose(after, before @ r.T + t, atol=1e-5)
+    queries = before[:: n // 200][:200] + 0.02 * np.asarray(jax.random.normal(jax.random.key(3), (200, 3)))
+    sdf_rest = frame_sdf(decoder, context16, features, rest, config)
+    sdf_moved = frame_sdf(decoder, context16, features, moved, config)
+    expected = np.asarray(jax.jit(sdf_rest)(jnp.asarray(queries, jnp.float32)))
+    got = np.asarray(jax.jit(sdf_moved)(jnp.asarray(queries @ r.T + t, jnp.float32)))
+    assert np.std(expected) > 1e-3
+    np.testing.assert_allclose(got, expected, atol=2e-5)
 
 
 def test_freeze_extremities(context16):

@@ -1,35 +1,19 @@
-"""A tiny end-to-end run of `python -m experiments.dfaust` and its refusals of bad input."""
+"""`python -m experiments.dfaust` end to end on the tiny subject (the session's shared run),
+its re-run, its refusals of bad input."""
 
+import contextlib
 import json
 
+import numpy as np
 import pytest
+import trimesh
 
+from autoavatar_jax.data import formats
 from experiments import dfaust
 
-TINY = ["--methods", "ours,pose", "--stage1-steps", "2", "--stage2-steps", "1", "--steps", "1,2",
-        "--start-every", "4", "--mesh-resolution", "32", "--quiet"]
 
-
-@pytest.fixture(scope="module")
-def tiny_subject(tmp_path_factory, small_body):
-    """A DFaust-layout tree of the synthetic subject: 3 sequences of 12 frames, coarse body."""
-    from autoavatar_jax.data.synthetic4d import generate_subject
-
-    root = tmp_path_factory.mktemp("tiny-dfaust") / "data"
-    generate_subject(root, frames=12, sequences=["jumping_jacks", "chicken_wings", "one_leg_jump"],
-                     body=small_body, show_progress=False)
-    return root
-
-
-@pytest.fixture(scope="module")
-def finished_run(tiny_subject, tmp_path_factory):
-    out = tmp_path_factory.mktemp("experiment")
-    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *TINY]) == 0
-    return out
-
-
-def test_end_to_end_writes_the_table_plot_and_renders(finished_run):
-    out = finished_run
+def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
+    out = tiny_experiment
     results = json.loads((out / "results.json").read_text())
     for split, starts in (("interpolation", 1), ("extrapolation", 2)):
         for method in ("Ours", "Pose"):
@@ -52,18 +36,94 @@ def test_end_to_end_writes_the_table_plot_and_renders(finished_run):
     assert {"data", "preprocessing", "training ours", "evaluation pose", "report"} <= set(timings)
 
 
-def test_rerun_skips_finished_stages(finished_run, tiny_subject, capsys):
-    out = finished_run
-    before = (out / "eval" / "ours.json").stat().st_mtime_ns
-    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *TINY]) == 0
+def test_the_size_flags_reach_the_training_runs(tiny_experiment):
+    for method in ("ours", "pose"):
+        record = json.loads((tiny_experiment / "train" / method / "config.json").read_text())["train"]
+        assert record["uv_resolution"] == 16 and record["method"] == method
+        assert record["stage1_points"] == [64, 64, 32] and record["stage2_points"] == [32, 32, 16]
+        assert (record["stage1_steps"], record["stage2_steps"]) == (3, 2)
+
+
+def test_a_score_recomputed_by_hand(tiny_experiment):
+    """The table's interpolation Ours at step 2 (one start: frame 10 of chicken_wings, so step 2
+    is frame 11), recomputed from the trained run: a rollout written out here, a dense
+    marching-cubes mesh and trimesh's closest points to the scan of frame 11. A wrong pairing
+    of step, start and scan frame would miss by the motion of a frame."""
+    import jax
+    import jax.numpy as jnp
+    from skimage.measure import marching_cubes
+
+    from autoavatar_jax.data.prepare import load_sequence_arrays, pose_body, simplified_scan
+    from autoavatar_jax.evaluate import EvaluationSettings
+    from autoavatar_jax.meshing import grid_for_box
+    from autoavatar_jax.model.autoavatar import AutoAvatar, decoder_of, encode_heights, frame_sdf, freeze_extremities
+    from autoavatar_jax.train import load_run
+
+    out = tiny_experiment
+    config, params, context = load_run(out / "train" / "ours", out / "cache-quick")
+    model_config = config.model_config()
+    net = AutoAvatar(model_config)
+    arrays = load_sequence_arrays(out / "cache-quick", "chicken_wings")
+    poses, heights = np.asarray(arrays["poses"]), np.asarray(arrays["heights"])
+
+    encode = jax.jit(lambda history, window: net.apply(params, context, history, window, method=AutoAvatar.encode))
+    # Step 1 predicts frame 10 from the ground truth of frames 7-9; step 2 frame 11 from 8, 9
+    # and step 1's re-encoded prediction, head, hands and feet held at step 1's features.
+    first = encode(heights[7:10], poses[7:11])
+    sdf1 = frame_sdf(decoder_of(net, params), context, first, poses[10], model_config)
+    predicted = jax.jit(lambda: encode_heights(context, sdf1, poses[10], model_config))()
+    second = encode(jnp.concatenate([heights[8:10], predicted[None]]), poses[8:12])
+    second = freeze_extremities(second, first, context.extremity)
+    sdf2 = jax.jit(frame_sdf(decoder_of(net, params), context, second, poses[11], model_config))
+
+    settings = EvaluationSettings(mesh_resolution=32)
+    body = pose_body(context.body, poses[11:12])[0][0]
+    grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
+    axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    values = np.array(sdf2(jnp.asarray(points, jnp.float32))).reshape(grid.shape)
+    vertices, faces, _, _ = marching_cubes(values, 0.0, spacing=(grid.voxel,) * 3)
+    mesh = trimesh.Trimesh(vertices + grid.origin, faces, process=False)
+    scan, _ = simplified_scan(out / "cache-quick", "chicken_wings", 11)
+    _, distance, _ = trimesh.proximity.closest_point(mesh, scan)
+    by_hand = 1000.0 * distance.mean()
+
+    table = json.loads((out / "results.json").read_text())["interpolation"]["Ours"]["scan_to_pred_mm"]["2"]
+    np.testing.assert_allclose(table, by_hand, rtol=2e-3)
+    scan_before, _ = simplified_scan(out / "cache-quick", "chicken_wings", 10)
+    _, other, _ = trimesh.proximity.closest_point(mesh, scan_before)
+    print("by hand", by_hand, "table", table, "frame 10", 1000 * other.mean())
+    assert abs(1000.0 * other.mean() - table) > 5 * abs(table - by_hand)  # frames are told apart
+
+
+def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):
+    out = tiny_experiment
+    writes = []
+    real_atomic_path = formats.atomic_path
+
+    @contextlib.contextmanager
+    def counted(path):
+        writes.append(str(path))
+        with real_atomic_path(path) as temporary:
+            yield temporary
+
+    monkeypatch.setattr(formats, "atomic_path", counted)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished stage ran again")
+
+    monkeypatch.setattr(dfaust, "train", refuse)
+    monkeypatch.setattr(dfaust, "evaluate_sequence", refuse)
+    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args]) == 0
     printed = capsys.readouterr().out
-    assert "finished before" in printed and "done before" in printed
-    assert (out / "eval" / "ours.json").stat().st_mtime_ns == before
+    assert printed.count("finished before") == 2 and printed.count("done before") == 2
+    assert not [w for w in writes if "/eval/" in w or "/train/" in w or "/cache-" in w], writes
+    assert any(w.endswith("results.md") for w in writes)  # the report is rebuilt
 
 
-def test_another_configuration_is_refused(finished_run, tiny_subject, capsys):
-    changed = [a if a != "32" else "64" for a in TINY]
-    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(finished_run), *changed]) == 2
+def test_another_configuration_is_refused(tiny_experiment, tiny_subject, experiment_args, capsys):
+    changed = [a if a != "32" else "64" for a in experiment_args]
+    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(tiny_experiment), *changed]) == 2
     error = capsys.readouterr().err
     assert "another configuration" in error and "mesh_resolution" in error and "--force" in error
 
@@ -79,7 +139,9 @@ def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):
     assert dfaust.main(["--data-root", str(tmp_path / "empty"), "--out", str(tmp_path / "d")]) == 2
     error = capsys.readouterr().err
     assert "missing folder" in error and "DFaust_67" in error
-    assert not (tmp_path / "a").exists() and not (tmp_path / "d").exists()
+    assert dfaust.main(["--points", "64,64", "--out", str(tmp_path / "e")]) == 2
+    assert "--points takes three positive counts" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in "abde")
 
 
 def test_evaluation_bookkeeping_of_the_settings():

@@ -9,7 +9,7 @@ from autoavatar_jax.body.model import SMPL_PARENTS
 from autoavatar_jax.body.observers import joint_association
 from autoavatar_jax.model import features as F
 from autoavatar_jax.model.decoder import SDFDecoder, fourier_encode, knn, neighbour_geometry, softplus
-from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
+from autoavatar_jax.model.losses import LossWeights, igr_loss, sdf_and_gradient
 
 
 def random_poses(key, shape):
@@ -88,53 +88,113 @@ def test_knn_is_exact():
     np.testing.assert_array_equal(indices[:, 0], distance.argmin(axis=1))
 
 
-def test_decoder_is_rotation_invariant_and_smooth():
-    key = jax.random.key(3)
-    observers = jax.random.normal(key, (64, 3)) * 0.2
+@pytest.fixture(scope="module")
+def cloud_decoder():
+    """A decoder (paper widths) with random output layers over 64 observers of a 0.2 m cloud;
+    sdf(params, queries, observers, normals) -> (P,)."""
+    observers = jax.random.normal(jax.random.key(3), (64, 3)) * 0.2
     normals = observers / jnp.linalg.norm(observers, axis=1, keepdims=True)
     features = jax.random.normal(jax.random.key(4), (64, 64))
     decoder = SDFDecoder()
-    queries = jax.random.normal(jax.random.key(5), (32, 3)) * 0.3
 
     def sdf(params, q, obs, nrm):
         idx = knn(q, obs, 20)
         d, c = neighbour_geometry(q, obs, nrm, idx)
         return decoder.apply(params, features[idx], d, c)
 
+    queries = jax.random.normal(jax.random.key(5), (32, 3)) * 0.3
     idx = knn(queries, observers, 20)
     d, c = neighbour_geometry(queries, observers, normals, idx)
     params = decoder.init(jax.random.key(0), features[idx], d, c)
+    return decoder, params, sdf, observers, normals, features
+
+
+def test_decoder_is_rotation_invariant(cloud_decoder):
+    _, params, sdf, observers, normals, _ = cloud_decoder
+    queries = jax.random.normal(jax.random.key(5), (32, 3)) * 0.3
     rotation = jnp.asarray(Rotation.from_rotvec([0.4, 1.1, -0.3]).as_matrix(), jnp.float32)
     np.testing.assert_allclose(
         sdf(params, queries, observers, normals),
         sdf(params, queries @ rotation.T, observers @ rotation.T, normals @ rotation.T), atol=1e-5,
     )
-    assert fourier_encode(jnp.zeros((5, 2))).shape == (5, 18)
-    check_grads(lambda q: sdf(params, q, observers, normals), (queries,), order=1, modes=["rev"], atol=5e-2, rtol=5e-2)
+
+
+def test_decoder_ignores_the_order_of_the_neighbours(cloud_decoder):
+    decoder, params, _, observers, normals, features = cloud_decoder
+    queries = jax.random.normal(jax.random.key(6), (16, 3)) * 0.3
+    idx = knn(queries, observers, 20)
+    d, c = neighbour_geometry(queries, observers, normals, idx)
+    order = jax.random.permutation(jax.random.key(7), 20)
+    values = decoder.apply(params, features[idx], d, c)
+    shuffled = decoder.apply(params, features[idx][:, order], d[:, order], c[:, order])
+    np.testing.assert_allclose(values, shuffled, rtol=1e-5, atol=1e-6)
+    # ... while the features it reads do matter.
+    assert np.abs(np.asarray(decoder.apply(params, -features[idx], d, c) - values)).max() > 1e-3
+
+
+def test_decoder_gradients_match_finite_differences(cloud_decoder):
+    """Away from queries whose neighbour set a small step changes, the SDF is smooth: its
+    gradient matches central differences at check_grads' float32 tolerance."""
+    _, params, sdf, observers, normals, _ = cloud_decoder
+    queries = np.asarray(jax.random.normal(jax.random.key(8), (400, 3)) * 0.3)
+    distance = np.sort(np.linalg.norm(queries[:, None] - np.asarray(observers)[None], axis=-1), axis=1)
+    stable = queries[distance[:, 20] - distance[:, 19] > 0.01][:24]
+    assert len(stable) == 24
+    check_grads(lambda q: sdf(params, q, observers, normals), (jnp.asarray(stable),), order=1, modes=["rev", "fwd"])
+
+
+def test_fourier_encoding_values():
+    x = jnp.array([[0.3, -0.7], [1.0, 0.05]])
+    encoded = np.asarray(fourier_encode(x))
+    assert encoded.shape == (2, 18)
+    for row, (a, b) in zip(encoded, np.asarray(x, np.float64)):
+        expected = [a, b]
+        for value in (a, b):
+            angles = np.pi * np.array([1.0, 2.0, 4.0, 8.0]) * value
+            expected += [*np.sin(angles), *np.cos(angles)]
+        np.testing.assert_allclose(row, expected, atol=1e-5)
+
+
+def test_softplus_matches_pytorch():
     x = jnp.linspace(-1, 1, 11)
-    np.testing.assert_allclose(softplus(x), np.where(100 * x > 20, x, np.log1p(np.exp(np.minimum(100 * np.asarray(x), 20))) / 100), atol=1e-6)
+    expected = np.where(100 * x > 20, x, np.log1p(np.exp(np.minimum(100 * np.asarray(x), 20))) / 100)
+    np.testing.assert_allclose(softplus(x), expected, atol=1e-6)
 
 
-def test_igr_loss_terms_on_an_exact_sphere():
+def test_igr_loss_terms_against_numpy():
+    """A field whose gradient norm is |p| / r, 1 on its zero set only, scored on points off
+    the surface: every term, its point set and its weight in the total against numpy."""
     radius = 0.3
 
-    def sphere(points):
-        return jnp.linalg.norm(points, axis=-1) - radius
+    def field(points):
+        return (jnp.sum(points**2, axis=-1) - radius**2) / (2.0 * radius)
 
     directions = jax.random.normal(jax.random.key(0), (200, 3))
     directions /= jnp.linalg.norm(directions, axis=1, keepdims=True)
-    surface = radius * directions
+    surface = (radius + 0.02 * jax.random.normal(jax.random.key(3), (200, 1))) * directions
+    normals = directions + 0.2 * jax.random.normal(jax.random.key(4), (200, 3))
     near = surface + 0.05 * jax.random.normal(jax.random.key(1), (200, 3))
     box = jax.random.uniform(jax.random.key(2), (100, 3), minval=-0.5, maxval=0.5)
-    total, terms = igr_loss(sphere, surface, directions, near, box)
-    assert terms["surface"] < 1e-6 and terms["normal"] < 1e-5 and terms["eikonal"] < 1e-8
-    expected_off = np.mean(np.exp(-50 * np.abs(np.linalg.norm(np.asarray(box), axis=1) - radius)))
-    np.testing.assert_allclose(terms["off_surface"], expected_off, rtol=1e-4)
-    np.testing.assert_allclose(total, sum(terms[k] for k in ("surface", "normal", "eikonal")) + 0.1 * expected_off, rtol=1e-5)
-    _, flipped = igr_loss(sphere, surface, -directions, near, box)
-    np.testing.assert_allclose(flipped["normal"], 2.0, atol=1e-4)
-    values, gradient = sdf_and_gradient(lambda p: 2.0 * sphere(p), surface)
-    np.testing.assert_allclose(np.linalg.norm(gradient, axis=1), 2.0, atol=1e-5)
+    weights = LossWeights(surface=3.0, normal=0.5, eikonal=0.25, off_surface=2.0, gamma=20.0)
+    total, terms = igr_loss(field, surface, normals, near, box, weights)
+
+    s, n, p, u = (np.asarray(a, np.float64) for a in (surface, normals, near, box))
+    value = lambda x: (np.sum(x**2, axis=-1) - radius**2) / (2 * radius)  # noqa: E731
+    gradient = lambda x: x / radius  # noqa: E731
+    expected = {
+        "surface": np.mean(np.abs(value(s))),
+        "normal": np.mean(np.linalg.norm(gradient(s) - n, axis=-1)),
+        "eikonal": np.mean((np.linalg.norm(gradient(np.concatenate([p, u])), axis=-1) - 1.0) ** 2),
+        "off_surface": np.mean(np.exp(-20.0 * np.abs(value(u)))),
+    }
+    for name, reference in expected.items():
+        assert reference > 1e-3, name  # every term is live on this field
+        np.testing.assert_allclose(terms[name], reference, rtol=1e-5, err_msg=name)
+    weighted = 3.0 * expected["surface"] + 0.5 * expected["normal"] + 0.25 * expected["eikonal"] + 2.0 * expected["off_surface"]
+    np.testing.assert_allclose(total, weighted, rtol=1e-5)
+    values, gradient_of_double = sdf_and_gradient(lambda x: 2.0 * field(x), surface)
+    np.testing.assert_allclose(values, 2.0 * value(s), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(gradient_of_double, 2.0 * gradient(s), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("bad", [-0.01])

@@ -294,3 +294,63 @@ def test_gradients_reach_all_params(tiny, tiny_grad):
         name = jax.tree_util.keystr(path)
         assert np.all(np.isfinite(g)), name
         assert np.mean(g != 0) > 0.5, name
+
+
+# ---------------------------------------------------------------------------- values
+
+
+def _numpy_conv(x, kernel, stride):
+    """Cross-correlation of an (H, W, Ci) map with a (k, k, Ci, Co) kernel, zero padding k // 2
+    on every side (PyTorch's padding=k//2), in float64."""
+    k = kernel.shape[0]
+    pad = k // 2
+    padded = np.pad(x, ((pad, pad), (pad, pad), (0, 0)))
+    h_out, w_out = -(-x.shape[0] // stride), -(-x.shape[1] // stride)
+    out = np.zeros((h_out, w_out, kernel.shape[-1]))
+    for a in range(k):
+        for b in range(k):
+            taps = padded[a : a + stride * h_out : stride, b : b + stride * w_out : stride]
+            out += taps @ kernel[a, b]
+    return out
+
+
+def _numpy_block(p, x, down=False, up=False):
+    leaky = lambda v: np.where(v > 0, v, 0.2 * v)  # noqa: E731
+    if up:
+        x = np.stack([_torch_bilinear_up2(x[..., c]) for c in range(x.shape[-1])], axis=-1)
+    stride = 2 if down else 1
+    h = leaky(_numpy_conv(x, p["conv1"]["conv"]["kernel"], 1) + p["conv1"]["bias"])
+    h = leaky(_numpy_conv(h, p["conv2"]["conv"]["kernel"], stride) + p["conv2"]["bias"])
+    return h + x[::stride, ::stride] @ p["skip"]["kernel"][0, 0]
+
+
+def _numpy_unet(p, x):
+    """An independent float64 forward of the UNet's topology: an input block, four stride-2
+    blocks, four upsampling blocks each plus the skip of its resolution, tanh of a 1x1 conv."""
+    y = _numpy_block(p["in_block"], x)
+    skips = [y]
+    for i in range(1, 5):
+        y = _numpy_block(p[f"down{i}"], y, down=True)
+        skips.append(y)
+    for i in range(1, 5):
+        y = _numpy_block(p[f"up{i}"], y, up=True) + skips[4 - i]
+    return np.tanh(y @ p["out_conv"]["kernel"][0, 0] + p["out_conv"]["bias"])
+
+
+def test_unet_values_match_an_independent_forward(tiny):
+    """Every parameter random (untied biases and the output layer included): the output equals
+    a numpy transcription of the architecture, so dropping a skip, another LeakyReLU slope,
+    another upsampling or padding would all show."""
+    model, params, x = tiny
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(7), len(leaves))
+    # Kernels at a fan-in scale, so that 14 convolutions deep the output is not saturated.
+    random = jax.tree_util.tree_unflatten(treedef, [
+        jax.random.normal(k, leaf.shape) * (0.1 if leaf.ndim < 4 else 0.5 / np.sqrt(np.prod(leaf.shape[:-1])))
+        for leaf, k in zip(leaves, keys)
+    ])
+    y = np.asarray(jax.jit(model.apply)(random, x))[0]
+    as_numpy = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), random)["params"]
+    expected = _numpy_unet(as_numpy, np.asarray(x[0], np.float64))
+    assert 0.05 < np.std(expected) and np.median(np.abs(expected)) < 0.8  # neither flat nor saturated
+    np.testing.assert_allclose(y, expected, atol=1e-5)
