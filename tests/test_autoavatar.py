@@ -18,6 +18,7 @@ from autoavatar_jax.model.autoavatar import (
     freeze_extremities,
 )
 from autoavatar_jax.model.decoder import SDFDecoder
+from helpers import perturbed
 
 
 @pytest.fixture(scope="module")
@@ -35,13 +36,6 @@ def test_config_channels_and_validation():
         ModelConfig(method="snarf")
     with pytest.raises(ValueError, match="multiple of 16"):
         ModelConfig(uv_resolution=100)
-
-
-def _live(params, key, scale=1e-2):
-    """params with every leaf perturbed, so zero-initialised layers pass their inputs on."""
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    return jax.tree_util.tree_unflatten(treedef, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
 
 
 # What each method reads, by pose index into its window (the last is the predicted frame's).
@@ -65,7 +59,7 @@ def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body
     heights = 0.01 * jax.random.normal(jax.random.key(0), (config.history, n))
     poses = 0.2 * jax.random.normal(jax.random.key(1), (frames, 75))
     queries = model.v_template[:: n // 64][:64] + 0.01
-    params = _live(jax.jit(net.init)(jax.random.key(3), context16, heights, poses, queries), jax.random.key(4))
+    params = perturbed(jax.jit(net.init)(jax.random.key(3), context16, heights, poses, queries), 4, 1e-2)
     # One variant per input: the base, heights moved, then each pose's rotations moved in turn
     # (joints 1-23, so the root frame and hence the decoder's geometry stay put).
     bend = jnp.zeros(75).at[6:].set(0.3)

@@ -1,16 +1,29 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import trimesh
 
+from autoavatar_jax.data.prepare import load_manifest, load_subject_body, simplified_scan
+from autoavatar_jax.metrics import inside_fractions, scan_inside
+from helpers import perturbed
+
+from autoavatar_jax import evaluate
 from autoavatar_jax.evaluate import (
     REPORTED_STEPS,
+    EvaluationSettings,
+    ScanFractions,
+    SequenceScores,
     height_errors,
+    load_registrations,
     rollout,
     rollout_inputs,
     start_frames,
     step_history,
     step_sdf,
+    summarise,
 )
 from autoavatar_jax.model.autoavatar import (
     AutoAvatar,
@@ -20,6 +33,9 @@ from autoavatar_jax.model.autoavatar import (
     frame_sdf,
     freeze_extremities,
 )
+
+# The shared tiny experiment and its cache are made once, in one test worker.
+pytestmark = pytest.mark.xdist_group("experiment")
 
 
 def test_start_frames_bookkeeping():
@@ -44,9 +60,7 @@ def live_model(small_body):
     net = AutoAvatar(config)
     n = model.num_vertices
     params = net.init(jax.random.key(0), context, jnp.zeros((3, n)), jnp.zeros((4, 75)), jnp.zeros((4, 3)))
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.key(1), len(leaves))
-    params = jax.tree_util.tree_unflatten(treedef, [x + 1e-2 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    params = perturbed(params, 1, 1e-2)
     return config, context, params
 
 
@@ -96,3 +110,58 @@ def test_height_errors():
     truth = jnp.array([[[0.01, -0.02, 0.0]]])
     predicted = jnp.array([[[0.012, 0.05, 0.003]]])
     np.testing.assert_allclose(height_errors(predicted, truth, -0.02), [0.0025])
+
+
+def test_summarise_averages_every_start_and_counts_missing_surfaces():
+    settings = EvaluationSettings(steps=(1, 2, 4))
+    a = SequenceScores("a", np.array([20, 40]), np.array([[1.0, 2.0, np.nan], [3.0, 4.0, 5.0]]),
+                       np.array([[0.1, 0.3], [0.2, 0.5]]), {}, 0, 0)
+    b = SequenceScores("b", np.array([20]), np.array([[5.0, 9.0, 7.0]]), np.array([[0.3, 0.1]]), {}, 0, 0)
+    summary = summarise([a, b], settings)
+    assert summary["starts"] == 3 and summary["missing_surfaces"] == 1
+    assert summary["scan_to_pred_mm"] == pytest.approx({"1": 3.0, "2": 5.0, "4": 6.0})
+    assert summary["volume_change_mse"] == pytest.approx({"2": 0.2, "4": 0.3})
+    without_volume = dataclasses.replace(b, volume_change=None)
+    assert summarise([a, without_volume], settings)["volume_change_mse"] is None
+    empty = summarise([], settings)
+    assert empty["starts"] == 0 and empty["scan_to_pred_mm"] == {"1": None, "2": None, "4": None}
+
+
+def _scan_to_registration_mm(cache, registrations, faces, name, t, frame):
+    scan, _ = simplified_scan(cache, name, t)
+    mesh = trimesh.Trimesh(registrations[name][frame], faces, process=False)
+    return 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
+
+
+def test_registrations_are_aligned_with_the_scans(tiny_cache):
+    """Each frame's registration is the surface its scan samples: the scan of frame t lies on
+    registration t, nearer than on the registrations two frames around it."""
+    names = ["jumping_jacks", "one_leg_jump"]
+    registrations, why = load_registrations(tiny_cache, names)
+    assert why is None
+    manifest = load_manifest(tiny_cache)
+    faces = np.asarray(load_subject_body(manifest["data_root"], "90001").model.faces)
+    for name in names:
+        assert registrations[name].shape[0] == manifest["sequences"][name]["frames"]
+        for t in (3, 6):
+            on, before, after = (_scan_to_registration_mm(tiny_cache, registrations, faces, name, t, f)
+                                 for f in (t, t - 2, t + 2))
+            assert on < 0.7 * min(before, after), (name, t, on, before, after)
+
+
+def test_scan_fractions_pair_frames_and_are_read_once(tiny_cache, monkeypatch):
+    registrations, _ = load_registrations(tiny_cache, ["jumping_jacks"])
+    offsets = np.random.default_rng(0).uniform(-0.025, 0.025, (4, 3))
+    reads = []
+    real = evaluate.simplified_scan
+    monkeypatch.setattr(evaluate, "simplified_scan", lambda *a: reads.append(a[1:]) or real(*a))
+    fractions = ScanFractions(tiny_cache, registrations, offsets)
+    first = fractions("jumping_jacks", 5)
+    again = fractions("jumping_jacks", 5)
+    assert reads == [("jumping_jacks", 5)] and again is first
+    vertices, faces = real(tiny_cache, "jumping_jacks", 5)
+    expected = inside_fractions(lambda p: scan_inside(vertices, faces, p), registrations["jumping_jacks"][5], offsets)
+    np.testing.assert_array_equal(first, expected)
+    other, _ = real(tiny_cache, "jumping_jacks", 9)
+    assert not np.array_equal(other, vertices)
+    assert 0.2 < first.mean() < 0.8  # points around a surface: about half inside

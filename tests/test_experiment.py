@@ -11,6 +11,9 @@ import trimesh
 from autoavatar_jax.data import formats
 from experiments import dfaust
 
+# The shared tiny experiment and its cache are made once, in one test worker.
+pytestmark = pytest.mark.xdist_group("experiment")
+
 
 def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     out = tiny_experiment
@@ -54,8 +57,9 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     from skimage.measure import marching_cubes
 
     from autoavatar_jax.data.prepare import load_sequence_arrays, pose_body, simplified_scan
-    from autoavatar_jax.evaluate import EvaluationSettings
+    from autoavatar_jax.evaluate import EvaluationSettings, load_registrations
     from autoavatar_jax.meshing import grid_for_box
+    from autoavatar_jax.metrics import cube_offsets, inside_fractions, scan_inside, volume_change_mse
     from autoavatar_jax.model.autoavatar import AutoAvatar, decoder_of, encode_heights, frame_sdf, freeze_extremities
     from autoavatar_jax.train import load_run
 
@@ -88,12 +92,27 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     _, distance, _ = trimesh.proximity.closest_point(mesh, scan)
     by_hand = 1000.0 * distance.mean()
 
-    table = json.loads((out / "results.json").read_text())["interpolation"]["Ours"]["scan_to_pred_mm"]["2"]
+    scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours"]
+    table = scores["scan_to_pred_mm"]["2"]
     np.testing.assert_allclose(table, by_hand, rtol=2e-3)
     scan_before, _ = simplified_scan(out / "cache-quick", "chicken_wings", 10)
     _, other, _ = trimesh.proximity.closest_point(mesh, scan_before)
-    print("by hand", by_hand, "table", table, "frame 10", 1000 * other.mean())
     assert abs(1000.0 * other.mean() - table) > 5 * abs(table - by_hand)  # frames are told apart
+
+    # The volume change at step 2: inside fractions at the cube points around the
+    # registrations of frames 10 and 11, the prediction's from steps 1 and 2, the scans' own.
+    registrations, why = load_registrations(out / "cache-quick", ["chicken_wings"])
+    assert why is None
+    offsets = cube_offsets(settings.seed, settings.cube_points, settings.cube_size)
+    predicted, scanned = [], []
+    for frame, sdf in zip((10, 11), (jax.jit(sdf1), sdf2)):
+        centers = registrations["chicken_wings"][frame]
+        predicted.append(inside_fractions(lambda p: np.asarray(sdf(jnp.asarray(p, jnp.float32))) < 0.0, centers, offsets))
+        scan_vertices, scan_faces = simplified_scan(out / "cache-quick", "chicken_wings", frame)
+        scanned.append(inside_fractions(lambda p: scan_inside(scan_vertices, scan_faces, p), centers, offsets))
+    keep = np.asarray(context.extremity) < 0.5
+    volume = volume_change_mse(np.stack(scanned), np.stack(predicted), keep)
+    np.testing.assert_allclose(scores["volume_change_mse"]["2"], volume, rtol=1e-5)
 
 
 def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):

@@ -140,7 +140,7 @@ def test_decoder_gradients_match_finite_differences(cloud_decoder):
     distance = np.sort(np.linalg.norm(queries[:, None] - np.asarray(observers)[None], axis=-1), axis=1)
     stable = queries[distance[:, 20] - distance[:, 19] > 0.01][:24]
     assert len(stable) == 24
-    check_grads(lambda q: sdf(params, q, observers, normals), (jnp.asarray(stable),), order=1, modes=["rev", "fwd"])
+    check_grads(jax.jit(lambda q: sdf(params, q, observers, normals)), (jnp.asarray(stable),), order=1, modes=["rev", "fwd"])
 
 
 def test_fourier_encoding_values():

@@ -1,6 +1,7 @@
 """The preprocessing cache: layout, ground-truth accuracy against the generator's exact surface,
 scan cleaning, resumption, settings guard and bad input."""
 
+import contextlib
 import hashlib
 import json
 import os
@@ -13,7 +14,6 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from autoavatar_jax.body.model import lbs
-from autoavatar_jax.body.synthetic import synthetic_body
 from autoavatar_jax.data import formats, prepare
 from autoavatar_jax.data.synthetic4d import SUBJECT, generate_subject
 
@@ -23,12 +23,11 @@ H_MIN, H_MAX = -0.02, 0.08
 
 
 @pytest.fixture(scope="module")
-def subject(tmp_path_factory):
+def subject(tmp_path_factory, small_body):
     """A tiny synthetic subject and its quick-preset cache, prepared once:
     (data root, cache, body, loaded arrays per sequence)."""
     root = tmp_path_factory.mktemp("synthetic")
-    body = synthetic_body(num_vertices=2500, voxel_size=0.008)
-    generate_subject(root, frames=FRAMES, sequences=list(SEQUENCES), body=body, show_progress=False)
+    generate_subject(root, frames=FRAMES, sequences=list(SEQUENCES), body=small_body, show_progress=False)
     cache = tmp_path_factory.mktemp("cache") / "cache"
     prepare.prepare_cache(root, SUBJECT, cache, show_progress=False)
     arrays = {name: prepare.load_sequence_arrays(cache, name, mmap=False) for name in SEQUENCES}
@@ -109,7 +108,7 @@ def test_manifest(subject):
         assert info["frames"] == FRAMES and info["source"] == name
         assert info["frame_numbers"] == list(range(FRAMES))
     assert set(manifest["versions"]) == {"numpy", "jax", "trimesh", "autoavatar_jax"}
-    assert manifest["ray_engine"] == "embree"
+    assert manifest["ray_engine"] == ("embree" if trimesh.ray.has_embree else "trimesh")
     assert manifest["split"]["extrapolation"] == [["one_leg_jump", 0, FRAMES]]
     assert manifest["split"]["interpolation"] == [["chicken_wings", FRAMES // 2, FRAMES]]
     with open(os.path.join(cache, "settings.json")) as f:
@@ -259,7 +258,6 @@ def test_resumes_after_an_interruption(subject, tmp_path, monkeypatch):
         os.remove(copy / target / f"{array}.npy")
     os.remove(copy / target / "sequence.json")
     os.remove(copy / "manifest.json")
-    others = {n: os.stat(copy / n / "heights.npy").st_mtime_ns for n in SEQUENCES if n != target}
 
     real = prepare._prepare_scan
     calls = []
@@ -288,16 +286,26 @@ def test_resumes_after_an_interruption(subject, tmp_path, monkeypatch):
         calls.append((sequence.name, t))
         return real(data_root, sequence, t, *args)
 
+    writes = []
+    real_atomic_path = prepare.atomic_path
+
+    @contextlib.contextmanager
+    def counted_writes(path):
+        writes.append(os.path.relpath(path, copy))
+        with real_atomic_path(path) as temporary:
+            yield temporary
+
     monkeypatch.setattr(prepare, "_prepare_scan", counted)
+    monkeypatch.setattr(prepare, "atomic_path", counted_writes)
     manifest = prepare.prepare_cache(root, SUBJECT, copy, show_progress=False)
     assert calls == [(target, t) for t in range(2, FRAMES)]
+    # The finished sequences are not written again, only the interrupted one and the manifest.
+    assert {w.split(os.sep)[0] for w in writes} <= {target, "manifest.json"}, writes
     for name in SEQUENCES:
         resumed = prepare.load_sequence_arrays(copy, name, mmap=False)
         for key in prepare.ARRAY_NAMES:
             np.testing.assert_array_equal(resumed[key], arrays[name][key], err_msg=f"{name} {key}")
             assert resumed[key].dtype == arrays[name][key].dtype
-    for name, mtime in others.items():
-        assert os.stat(copy / name / "heights.npy").st_mtime_ns == mtime
     assert files_under(copy) == files_under(cache)
     original = prepare.load_manifest(cache)
     for key in ("sequences", "split", "settings", "body_model"):

@@ -1,3 +1,4 @@
+import contextlib
 import json
 
 import h5py
@@ -126,16 +127,25 @@ def test_soft_tissue_amplitudes_and_parameters(synthetic):
         assert 0.005 <= peak <= 0.025, (name, peak)
 
 
-def test_deterministic_and_resumable(tmp_path, small_body, subject):
+def test_deterministic_and_resumable(tmp_path, small_body, subject, monkeypatch):
     root, _ = subject
     again = tmp_path / "again"
     generate_subject(again, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
     for relative in ("scans/90001/hips/hips.000003.ply", "DFaust_67/90001/90001_hips_poses.npz"):
         assert (again / relative).read_bytes() == (root / relative).read_bytes()
-    marker = again / "truth" / "90001" / "hips.npz"
-    before = marker.stat().st_mtime_ns
+    writes = []
+    real_atomic_path = formats.atomic_path
+
+    @contextlib.contextmanager
+    def counted(path):
+        writes.append(path)
+        with real_atomic_path(path) as temporary:
+            yield temporary
+
+    monkeypatch.setattr(formats, "atomic_path", counted)
     generate_subject(again, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
-    assert marker.stat().st_mtime_ns == before
+    assert not [w for w in writes if "hips" in str(w)], writes  # a finished sequence is not written again
+    monkeypatch.undo()
     other = tmp_path / "other"
     generate_subject(other, seed=1, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
     assert (other / "scans/90001/hips/hips.000003.ply").read_bytes() != (root / "scans/90001/hips/hips.000003.ply").read_bytes()

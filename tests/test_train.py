@@ -24,6 +24,10 @@ from autoavatar_jax.train import (
     train,
 )
 from autoavatar_jax import train as train_module
+from helpers import perturbed
+
+# The shared tiny experiment and its cache are made once, in one test worker.
+pytestmark = pytest.mark.xdist_group("experiment")
 
 # The tiny experiment's 'ours' configuration (tests/conftest.py), logged and checkpointed more
 # often: the update is the same program, so the two share one compilation per stage.
@@ -44,13 +48,6 @@ def read_metrics(run):
 
 def committed(*trees):
     return jax.device_put(trees, jax.devices()[0])
-
-
-def live(params, key, scale=1e-3):
-    """params with every leaf perturbed, so zero-initialised output layers pass inputs on."""
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    return jax.tree_util.tree_unflatten(treedef, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
 
 
 def test_presets_and_bad_configs():
@@ -117,12 +114,12 @@ def test_the_learning_rate_drops_at_the_stage_switch(data):
     np.testing.assert_allclose(sizes, [[1e-3] * 3] * 3 + [[1e-6] * 3] * 2, rtol=1e-4)
 
     # And the training step uses that optimiser: TINY's rates are 1e-4 then 1e-5.
-    state, cache, context = committed(init_state(TINY, data.context), data.caches[1], data.context)
+    state, caches, context = committed(init_state(TINY, data.context), data.caches, data.context)
     changes = []
     for step in range(TINY.stage1_steps + 1):
         stage = 1 if step < TINY.stage1_steps else 2
         before = jax.tree_util.tree_map(np.asarray, state.params)  # the step donates its input
-        state, _ = make_train_step(TINY, stage)(state, data.caches[stage] if stage == 2 else cache, context)
+        state, _ = make_train_step(TINY, stage)(state, caches[stage], context)
         after = jax.tree_util.tree_leaves(state.params)
         changes.append(max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip(after, jax.tree_util.tree_leaves(before))))
     np.testing.assert_allclose(changes[0], TINY.learning_rate, rtol=1e-3)
@@ -176,7 +173,7 @@ def test_non_finite_steps_are_skipped(data):
 def rollout_setup(data):
     """A live 'ours' (every weight perturbed) and one stage-2 window of three rollout steps."""
     config = dataclasses.replace(TINY, rollout=3)
-    params = live(init_state(config, data.context).params, jax.random.key(5))
+    params = perturbed(init_state(config, data.context).params, 5, 1e-3)
     window = sample_window(jax.random.key(0), with_rollout(data.caches[1], 3), PointCounts(64, 64, 32))
     return config, params, window
 

@@ -4,6 +4,7 @@ Parameter counts at the paper configuration (256x256, 131 channels) are checked 
 ``jax.eval_shape`` only; forward passes run at 32x32 / 48x48 with few channels.
 """
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -129,7 +130,8 @@ def test_resolution_not_divisible_by_16_raises(s):
 
 def test_wrong_resolution_after_init_fails(tiny):
     model, params, _ = tiny
-    with pytest.raises(Exception):
+    # The untied biases were made for 32x32: flax names the parameter and both shapes.
+    with pytest.raises(flax.errors.ScopeParamShapeError, match=r"bias.*\(48, 48, 3\).*\(32, 32, 3\)"):
         model.apply(params, jnp.zeros((1, 48, 48, 3)))
 
 
@@ -342,13 +344,13 @@ def test_unet_values_match_an_independent_forward(tiny):
     a numpy transcription of the architecture, so dropping a skip, another LeakyReLU slope,
     another upsampling or padding would all show."""
     model, params, x = tiny
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.key(7), len(leaves))
+    rng = np.random.default_rng(7)
     # Kernels at a fan-in scale, so that 14 convolutions deep the output is not saturated.
-    random = jax.tree_util.tree_unflatten(treedef, [
-        jax.random.normal(k, leaf.shape) * (0.1 if leaf.ndim < 4 else 0.5 / np.sqrt(np.prod(leaf.shape[:-1])))
-        for leaf, k in zip(leaves, keys)
-    ])
+    random = jax.tree_util.tree_map(
+        lambda leaf: jnp.asarray(rng.standard_normal(leaf.shape)
+                                 * (0.1 if leaf.ndim < 4 else 0.5 / np.sqrt(np.prod(leaf.shape[:-1]))), jnp.float32),
+        params,
+    )
     y = np.asarray(jax.jit(model.apply)(random, x))[0]
     as_numpy = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), random)["params"]
     expected = _numpy_unet(as_numpy, np.asarray(x[0], np.float64))
