@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from autoavatar_jax.body.model import lbs
+from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.model.autoavatar import (
     METHODS,
     AutoAvatar,
@@ -133,15 +133,21 @@ def test_body_prior_starts_at_the_body(context16, small_body):
     net = AutoAvatar(config)
     heights = jnp.zeros((config.history, model.num_vertices))
     poses = jnp.zeros((config.pose_frames, 75))
-    params = net.init(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
-    features = net.apply(params, context16, heights, poses, method=AutoAvatar.encode)
-    sdf = frame_sdf(lambda *a: net.apply(params, *a, method=AutoAvatar.decode), context16, features, poses[-1], config)
+    params = jax.jit(net.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
     vertices = np.asarray(model.v_template)
-    from autoavatar_jax.body.model import vertex_normals
     normals = np.asarray(vertex_normals(model.v_template, model.faces))
+    offsets = jnp.array([-0.01, 0.0, 0.01])
+
+    @jax.jit
+    def at_offsets(params):
+        features = net.apply(params, context16, heights, poses, method=AutoAvatar.encode)
+        sdf = frame_sdf(decoder_of(net, params), context16, features, poses[-1], config)
+        points = vertices[None] + offsets[:, None, None] * normals[None]
+        return sdf(points.reshape(-1, 3)).reshape(3, -1)
+
     # Tangent planes of neighbours a few centimetres apart sit a few millimetres off a curved
     # surface; the residual network learns that, the prior only has to be close and monotone.
-    medians = [np.median(np.asarray(sdf(jnp.asarray(vertices + o * normals)))) for o in (-0.01, 0.0, 0.01)]
+    medians = np.median(np.asarray(at_offsets(params)), axis=1)
     assert all(abs(m - o) < 4e-3 for m, o in zip(medians, (-0.01, 0.0, 0.01))), medians
     assert 0.7 < (medians[2] - medians[0]) / 0.02 < 1.3
 
@@ -165,7 +171,7 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     for method, target in expected.items():
         method_config = ModelConfig(uv_resolution=16, body_prior=True, method=method)
         net = AutoAvatar(method_config)
-        params = net.init(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
+        params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
 
         def reencode(context):
             features = net.apply(params, context, heights, poses, method=AutoAvatar.encode)

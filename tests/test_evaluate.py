@@ -34,8 +34,8 @@ from autoavatar_jax.model.autoavatar import (
     freeze_extremities,
 )
 
-# The shared tiny experiment and its cache are made once, in one test worker.
-pytestmark = pytest.mark.xdist_group("experiment")
+# The tiny cache and the compiled training steps are made once, in one test worker.
+pytestmark = pytest.mark.xdist_group("training")
 
 
 def test_start_frames_bookkeeping():
@@ -59,7 +59,7 @@ def live_model(small_body):
     context = build_context(model, layout, config)
     net = AutoAvatar(config)
     n = model.num_vertices
-    params = net.init(jax.random.key(0), context, jnp.zeros((3, n)), jnp.zeros((4, 75)), jnp.zeros((4, 3)))
+    params = jax.jit(net.init)(jax.random.key(0), context, jnp.zeros((3, n)), jnp.zeros((4, 75)), jnp.zeros((4, 3)))
     params = perturbed(params, 1, 1e-2)
     return config, context, params
 

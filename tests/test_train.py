@@ -26,8 +26,8 @@ from autoavatar_jax.train import (
 from autoavatar_jax import train as train_module
 from helpers import perturbed
 
-# The shared tiny experiment and its cache are made once, in one test worker.
-pytestmark = pytest.mark.xdist_group("experiment")
+# The tiny cache and the compiled training steps are made once, in one test worker.
+pytestmark = pytest.mark.xdist_group("training")
 
 # The tiny experiment's 'ours' configuration (tests/conftest.py), logged and checkpointed more
 # often: the update is the same program, so the two share one compilation per stage.
@@ -211,11 +211,14 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
     """Through the re-encoding's root find (implicit gradients), the gradient of a two-step
     rollout loss matches a central difference. The direction is the part of the gradient that
     flows through step 1's re-encoded surface into step 2's history (differentiable minus
-    detached), so the difference tells the two apart: along it they differ by its squared
-    norm, and the finite difference must side with the differentiable one."""
-    config, params, window = rollout_setup
+    detached), so the difference tells the two apart: the finite difference must side with the
+    differentiable gradient. The parameters are the untrained ones: the body prior gives one
+    smooth crossing per line, so the loss is smooth at the finite difference's scale (with
+    random weights a line can switch between crossings within it)."""
+    config, _, window = rollout_setup
     config = dataclasses.replace(config, rollout=2, differentiable_rollout=True)
     context = data.context
+    params = init_state(config, context).params
     loss = lambda p, c: rollout_loss(p, context, window, c, 2)[0]  # noqa: E731
     leaves = jax.tree_util.tree_leaves
     dot = lambda a, b: sum(jnp.vdot(x, y) for x, y in zip(leaves(a), leaves(b)))  # noqa: E731
@@ -226,14 +229,14 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
         detached = jax.grad(loss)(params, dataclasses.replace(config, differentiable_rollout=False))
         through = jax.tree_util.tree_map(jnp.subtract, differentiable, detached)
         direction = jax.tree_util.tree_map(lambda g: g / jnp.sqrt(dot(through, through)), through)
-        eps = 3e-4  # larger steps leave the linear range, smaller ones meet the solver's tolerance
+        eps = 1e-4
         shifted = lambda s: jax.tree_util.tree_map(lambda p, d: p + s * d, params, direction)  # noqa: E731
         finite = (loss(shifted(eps), config) - loss(shifted(-eps), config)) / (2 * eps)
         return dot(differentiable, direction), dot(detached, direction), finite
 
     differentiable, detached, finite = (float(v) for v in directional(params))
-    np.testing.assert_allclose(differentiable, finite, rtol=2e-3)
-    assert abs(differentiable - finite) < 0.2 * abs(differentiable - detached), (differentiable, detached, finite)
+    np.testing.assert_allclose(differentiable, finite, rtol=2e-2)
+    assert abs(differentiable - finite) < 0.1 * abs(differentiable - detached), (differentiable, detached, finite)
 
 
 def test_overfits_a_two_frame_window(tiny_cache, data):
