@@ -35,6 +35,24 @@ def pytest_configure(config):
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# Modules that read one expensive session fixture run in one test worker, so that it is made
+# once: the tiny experiment, the tiny cache with the compiled training steps, the full body.
+WORKER_GROUPS = {
+    "test_animate": "experiment", "test_experiment": "experiment",
+    "test_train": "training", "test_evaluate": "training",
+    "test_data_formats": "full-body", "test_observers": "full-body", "test_synthetic4d": "full-body",
+    "test_synthetic_body": "full-body", "test_uv": "full-body",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    # Every other module is a group of its own: pytest-xdist's loadgroup then hands out whole
+    # modules, which keeps each module's tests in their written order in one process.
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        item.add_marker(pytest.mark.xdist_group(WORKER_GROUPS.get(module, module)))
+
+
 def pytest_unconfigure(config):
     if _compilation_cache is not None:
         shutil.rmtree(_compilation_cache, ignore_errors=True)

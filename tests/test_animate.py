@@ -12,8 +12,6 @@ from autoavatar_jax.meshing import MeshResult
 from autoavatar_jax.train import preset_config
 from experiments import animate
 
-# The shared tiny experiment and its cache are made once, in one test worker.
-pytestmark = pytest.mark.xdist_group("experiment")
 
 FRAMES = 5
 

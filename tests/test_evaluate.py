@@ -34,8 +34,6 @@ from autoavatar_jax.model.autoavatar import (
     freeze_extremities,
 )
 
-# The tiny cache and the compiled training steps are made once, in one test worker.
-pytestmark = pytest.mark.xdist_group("training")
 
 
 def test_start_frames_bookkeeping():

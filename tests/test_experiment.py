@@ -11,8 +11,6 @@ import trimesh
 from autoavatar_jax.data import formats
 from experiments import dfaust
 
-# The shared tiny experiment and its cache are made once, in one test worker.
-pytestmark = pytest.mark.xdist_group("experiment")
 
 
 def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):

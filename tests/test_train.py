@@ -26,8 +26,6 @@ from autoavatar_jax.train import (
 from autoavatar_jax import train as train_module
 from helpers import perturbed
 
-# The tiny cache and the compiled training steps are made once, in one test worker.
-pytestmark = pytest.mark.xdist_group("training")
 
 # The tiny experiment's 'ours' configuration (tests/conftest.py), logged and checkpointed more
 # often: the update is the same program, so the two share one compilation per stage.
