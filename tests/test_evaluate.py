@@ -99,8 +99,12 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_model):
     assert float(jnp.abs(predicted[1, 1] - predicted[1, 0]).max()) > 1e-4
 
     # step_sdf rebuilds a step's surface: its heights are the rollout's.
-    sdf = step_sdf(params, context, config, inputs.poses[1], inputs.history[1], predicted[1], reference[1], 2)
-    again = encode_heights(context, sdf, inputs.poses[1][-horizon + 1], config)
+    @jax.jit
+    def reencoded(predicted, reference):
+        sdf = step_sdf(params, context, config, inputs.poses[1], inputs.history[1], predicted, reference, 2)
+        return encode_heights(context, sdf, inputs.poses[1][-horizon + 1], config)
+
+    again = reencoded(predicted[1], reference[1])
     np.testing.assert_allclose(again, predicted[1, 1], atol=5e-5)
 
 
