@@ -46,10 +46,10 @@ def test_the_size_flags_reach_the_training_runs(tiny_experiment):
 
 
 def test_a_score_recomputed_by_hand(tiny_experiment):
-    """The table's interpolation Ours at step 2 (one start: frame 10 of chicken_wings, so step 2
-    is frame 11), recomputed from the trained run: a rollout written out here, a dense
-    marching-cubes mesh and trimesh's closest points to the scan of frame 11. A wrong pairing
-    of step, start and scan frame would miss by the motion of a frame."""
+    """The table's interpolation Ours at steps 1 and 2 (one start: frame 10 of chicken_wings,
+    so the steps are frames 10 and 11), recomputed from the trained run: a rollout written out
+    here, dense marching-cubes meshes and trimesh's closest points to the scans of those
+    frames. A wrong pairing of step, start and scan frame would miss by a frame's motion."""
     import jax
     import jax.numpy as jnp
     from skimage.measure import marching_cubes
@@ -79,23 +79,22 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     sdf2 = jax.jit(frame_sdf(decoder_of(net, params), context, second, poses[11], model_config))
 
     settings = EvaluationSettings(mesh_resolution=32)
-    body = pose_body(context.body, poses[11:12])[0][0]
-    grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
-    axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
-    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    values = np.array(sdf2(jnp.asarray(points, jnp.float32))).reshape(grid.shape)
-    vertices, faces, _, _ = marching_cubes(values, 0.0, spacing=(grid.voxel,) * 3)
-    mesh = trimesh.Trimesh(vertices + grid.origin, faces, process=False)
-    scan, _ = simplified_scan(out / "cache-quick", "chicken_wings", 11)
-    _, distance, _ = trimesh.proximity.closest_point(mesh, scan)
-    by_hand = 1000.0 * distance.mean()
-
     scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours"]
-    table = scores["scan_to_pred_mm"]["2"]
-    np.testing.assert_allclose(table, by_hand, rtol=2e-3)
-    scan_before, _ = simplified_scan(out / "cache-quick", "chicken_wings", 10)
-    _, other, _ = trimesh.proximity.closest_point(mesh, scan_before)
-    assert abs(1000.0 * other.mean() - table) > 5 * abs(table - by_hand)  # frames are told apart
+    for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):
+        body = pose_body(context.body, poses[frame : frame + 1])[0][0]
+        grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
+        axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
+        points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        values = np.array(sdf(jnp.asarray(points, jnp.float32))).reshape(grid.shape)
+        vertices, faces, _, _ = marching_cubes(values, 0.0, spacing=(grid.voxel,) * 3)
+        mesh = trimesh.Trimesh(vertices + grid.origin, faces, process=False)
+        by_hand, other_frame = (
+            1000.0 * trimesh.proximity.closest_point(mesh, simplified_scan(out / "cache-quick", "chicken_wings", t)[0])[1].mean()
+            for t in (frame, frame + 1 if step == 1 else frame - 1)
+        )
+        table = scores["scan_to_pred_mm"][str(step)]
+        np.testing.assert_allclose(table, by_hand, rtol=2e-3, err_msg=f"step {step}")
+        assert abs(other_frame - table) > 5 * abs(table - by_hand), step  # neighbouring frames are told apart
 
     # The volume change at step 2: inside fractions at the cube points around the
     # registrations of frames 10 and 11, the prediction's from steps 1 and 2, the scans' own.
