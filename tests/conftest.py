@@ -6,13 +6,21 @@ the same program from different Python functions (a re-traced jit, another modul
 then compile it once, and nothing is left behind or read from an earlier run.
 """
 
+import os
 import shutil
 import tempfile
 
-import jax
-import pytest
+# Under pytest-xdist each worker gets one core's worth of XLA threads: two workers that each
+# ran a two-thread pool on two cores would only take turns.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ["XLA_FLAGS"] = " ".join(
+        [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1"]
+    ).strip()
 
-from autoavatar_jax.body.synthetic import synthetic_body
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from autoavatar_jax.body.synthetic import synthetic_body  # noqa: E402
 
 SEQUENCES = ["jumping_jacks", "chicken_wings", "one_leg_jump"]
 SUBJECT_FRAMES = 12
