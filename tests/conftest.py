@@ -44,21 +44,29 @@ def pytest_configure(config):
 
 
 # Modules that read one expensive session fixture run in one test worker, so that it is made
-# once: the tiny experiment, the tiny cache with the compiled training steps, the full body.
+# once: the tiny experiment, the compiled training steps, the full body. The evaluation tests
+# read the tiny cache, which the experiment's worker already holds when it gets to them.
 WORKER_GROUPS = {
-    "test_animate": "experiment", "test_experiment": "experiment",
-    "test_train": "training", "test_evaluate": "training",
+    "test_animate": "experiment", "test_experiment": "experiment", "test_train": "training",
     "test_data_formats": "full-body", "test_observers": "full-body", "test_synthetic4d": "full-body",
     "test_synthetic_body": "full-body", "test_uv": "full-body",
 }
+# Handed out longest first (measured), so that neither worker is left with a long group at the end.
+GROUP_ORDER = ["experiment", "training", "test_evaluate", "test_autoavatar", "full-body", "test_prepare",
+               "test_unet", "test_model_features", "test_heights"]
 
 
 def pytest_collection_modifyitems(config, items):
     # Every other module is a group of its own: pytest-xdist's loadgroup then hands out whole
     # modules, which keeps each module's tests in their written order in one process.
-    for item in items:
+    def group(item):
         module = item.module.__name__.rsplit(".", 1)[-1]
-        item.add_marker(pytest.mark.xdist_group(WORKER_GROUPS.get(module, module)))
+        return WORKER_GROUPS.get(module, module)
+
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(group(item)))
+    rank = {name: i for i, name in enumerate(GROUP_ORDER)}
+    items.sort(key=lambda item: rank.get(group(item), len(rank)))
 
 
 def pytest_unconfigure(config):
