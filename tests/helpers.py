@@ -1,5 +1,7 @@
 """Small helpers shared by the test modules."""
 
+import contextlib
+
 import jax
 import numpy as np
 
@@ -10,3 +12,19 @@ def perturbed(params, seed: int, scale: float):
     a random kernel each."""
     rng = np.random.default_rng(seed)
     return jax.tree_util.tree_map(lambda x: x + (scale * rng.standard_normal(x.shape)).astype(x.dtype), params)
+
+
+def count_writes(monkeypatch, module) -> list:
+    """Records the path of every file that `module` writes through its `atomic_path` (every
+    writer of the project goes through `formats.atomic_path`); returns the growing list."""
+    writes = []
+    real_atomic_path = module.atomic_path
+
+    @contextlib.contextmanager
+    def counted(path):
+        writes.append(str(path))
+        with real_atomic_path(path) as temporary:
+            yield temporary
+
+    monkeypatch.setattr(module, "atomic_path", counted)
+    return writes

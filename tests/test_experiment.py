@@ -1,7 +1,6 @@
 """`python -m experiments.dfaust` end to end on the tiny subject (the session's shared run),
 its re-run, its refusals of bad input."""
 
-import contextlib
 import json
 
 import numpy as np
@@ -10,6 +9,7 @@ import trimesh
 
 from autoavatar_jax.data import formats
 from experiments import dfaust
+from helpers import count_writes
 
 
 
@@ -114,16 +114,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
 def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):
     out = tiny_experiment
-    writes = []
-    real_atomic_path = formats.atomic_path
-
-    @contextlib.contextmanager
-    def counted(path):
-        writes.append(str(path))
-        with real_atomic_path(path) as temporary:
-            yield temporary
-
-    monkeypatch.setattr(formats, "atomic_path", counted)
+    writes = count_writes(monkeypatch, formats)
 
     def refuse(*args, **kwargs):
         raise AssertionError("a finished stage ran again")

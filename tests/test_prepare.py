@@ -1,7 +1,6 @@
 """The preprocessing cache: layout, ground-truth accuracy against the generator's exact surface,
 scan cleaning, resumption, settings guard and bad input."""
 
-import contextlib
 import hashlib
 import json
 import os
@@ -16,6 +15,7 @@ from scipy.spatial import cKDTree
 from autoavatar_jax.body.model import lbs
 from autoavatar_jax.data import formats, prepare
 from autoavatar_jax.data.synthetic4d import SUBJECT, generate_subject
+from helpers import count_writes
 
 SEQUENCES = ("jumping_jacks", "chicken_wings", "one_leg_jump")
 FRAMES = 6
@@ -286,21 +286,12 @@ def test_resumes_after_an_interruption(subject, tmp_path, monkeypatch):
         calls.append((sequence.name, t))
         return real(data_root, sequence, t, *args)
 
-    writes = []
-    real_atomic_path = prepare.atomic_path
-
-    @contextlib.contextmanager
-    def counted_writes(path):
-        writes.append(os.path.relpath(path, copy))
-        with real_atomic_path(path) as temporary:
-            yield temporary
-
     monkeypatch.setattr(prepare, "_prepare_scan", counted)
-    monkeypatch.setattr(prepare, "atomic_path", counted_writes)
+    writes = count_writes(monkeypatch, prepare)
     manifest = prepare.prepare_cache(root, SUBJECT, copy, show_progress=False)
     assert calls == [(target, t) for t in range(2, FRAMES)]
     # The finished sequences are not written again, only the interrupted one and the manifest.
-    assert {w.split(os.sep)[0] for w in writes} <= {target, "manifest.json"}, writes
+    assert {os.path.relpath(w, copy).split(os.sep)[0] for w in writes} <= {target, "manifest.json"}, writes
     for name in SEQUENCES:
         resumed = prepare.load_sequence_arrays(copy, name, mmap=False)
         for key in prepare.ARRAY_NAMES:

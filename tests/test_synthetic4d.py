@@ -1,4 +1,3 @@
-import contextlib
 import json
 
 import h5py
@@ -15,6 +14,7 @@ from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate
 from autoavatar_jax.data.synthetic4d import generate_subject
+from helpers import count_writes
 
 SEQUENCES = ["jumping_jacks", "hips"]
 FRAMES = 8
@@ -133,18 +133,9 @@ def test_deterministic_and_resumable(tmp_path, small_body, subject, monkeypatch)
     generate_subject(again, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
     for relative in ("scans/90001/hips/hips.000003.ply", "DFaust_67/90001/90001_hips_poses.npz"):
         assert (again / relative).read_bytes() == (root / relative).read_bytes()
-    writes = []
-    real_atomic_path = formats.atomic_path
-
-    @contextlib.contextmanager
-    def counted(path):
-        writes.append(path)
-        with real_atomic_path(path) as temporary:
-            yield temporary
-
-    monkeypatch.setattr(formats, "atomic_path", counted)
+    writes = count_writes(monkeypatch, formats)
     generate_subject(again, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
-    assert not [w for w in writes if "hips" in str(w)], writes  # a finished sequence is not written again
+    assert not [w for w in writes if "hips" in w], writes  # a finished sequence is not written again
     monkeypatch.undo()
     other = tmp_path / "other"
     generate_subject(other, seed=1, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)

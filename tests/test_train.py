@@ -5,14 +5,12 @@ import shutil
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from autoavatar_jax.data.pipeline import PointCounts, device_cache_from_arrays, sample_window, with_rollout
 from autoavatar_jax.model.autoavatar import AutoAvatar, decoder_of, encode_heights, frame_sdf
 from autoavatar_jax.model.losses import LossWeights
 from autoavatar_jax.train import (
-    TrainConfig,
     init_state,
     load_run,
     load_training_data,
