@@ -26,7 +26,7 @@ from matplotlib import colormaps
 from matplotlib.figure import Figure
 from PIL import Image, ImageDraw, ImageFont
 
-from autoavatar_jax.data.formats import atomic_path
+from autoavatar_jax import files
 
 _AMBIENT = 0.15
 _HEADLIGHT = 0.65
@@ -330,7 +330,7 @@ def side_by_side(images: Sequence[np.ndarray], labels: Sequence[str] | None = No
 def save_png(path, image: np.ndarray) -> None:
     """Writes an (H,W,3) uint8 image as PNG."""
     picture = _pil_image(image)
-    with atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         picture.save(tmp, format="PNG")
 
 
@@ -348,7 +348,7 @@ def save_gif(path, frames: Sequence[np.ndarray], fps: float = 15) -> None:
         raise ValueError(f"GIF frames differ in size (W,H): {sizes}")
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
-    with atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         pictures[0].save(tmp, format="GIF", save_all=True, append_images=pictures[1:],
                          duration=round(1000.0 / fps), loop=0)
 
@@ -399,5 +399,5 @@ def plot_error_vs_rollout(results: Mapping, path, metrics=("scan_to_pred_mm", "v
             ax.set_xlabel("rollout length (steps)")
             ax.set_ylabel(METRIC_LABELS.get(metric, metric))
             ax.grid(True, alpha=0.3)
-    with atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         figure.savefig(tmp, format="png", dpi=100)

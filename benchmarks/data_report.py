@@ -16,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from autoavatar_jax.data.prepare import load_manifest, load_sequence_arrays, load_subject_body, pose_body, ray_heights
+from autoavatar_jax.body.model import pose_body
+from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.data.prepare import ray_heights
 
 
 def main():
@@ -25,24 +27,24 @@ def main():
     parser.add_argument("--cache", type=Path, required=True)
     parser.add_argument("--every", type=int, default=10)
     args = parser.parse_args()
-    manifest = load_manifest(args.cache)
-    subject = manifest["subject"]
-    settings = manifest["settings"]
-    body = load_subject_body(args.data_root, subject)
-    faces = np.asarray(body.model.faces)
+    cache = Cache(args.cache)
+    subject = cache.subject
+    h_min, h_max = cache.height_range
+    body = cache.body()
+    faces = np.asarray(body.faces)
     differences, scan_at_min, exact_at_min = [], [], []
-    for name in manifest["sequences"]:
-        arrays = load_sequence_arrays(args.cache, name)
+    for name in cache.sequences:
+        arrays = cache.arrays(name)
         registration = np.load(args.data_root / "truth" / subject / f"{name}.npz")["registration"]
         frames = np.arange(0, len(arrays["poses"]), args.every)
-        vertices, normals = pose_body(body.model, np.asarray(arrays["poses"][frames]))
+        vertices, normals = pose_body(body, np.asarray(arrays["poses"][frames]))
         for i, t in enumerate(frames):
-            exact = ray_heights(registration[t], faces, vertices[i], normals[i], settings["h_min"], settings["h_max"])
+            exact = ray_heights(registration[t], faces, vertices[i], normals[i], h_min, h_max)
             cached = np.asarray(arrays["heights"][t])
-            both = (exact > settings["h_min"]) & (cached > settings["h_min"])
+            both = (exact > h_min) & (cached > h_min)
             differences.append(np.abs(exact - cached)[both])
-            scan_at_min.append(np.mean(cached <= settings["h_min"]))
-            exact_at_min.append(np.mean(exact <= settings["h_min"]))
+            scan_at_min.append(np.mean(cached <= h_min))
+            exact_at_min.append(np.mean(exact <= h_min))
     differences = np.concatenate(differences) * 1000
     summary_path = args.data_root / "truth" / subject / "summary.json"
     tissue = json.loads(summary_path.read_text())["sequences"] if summary_path.exists() else {}
@@ -53,7 +55,7 @@ def main():
         "fraction_at_h_min": {"scan": float(np.mean(scan_at_min)), "exact_surface": float(np.mean(exact_at_min))},
         "soft_tissue": {k: {"peak_mm": round(v["dynamic_peak_mm"], 1), "rms_mm": round(v["dynamic_rms_mm"], 1)}
                         for k, v in tissue.items()},
-        "cache_seconds": manifest.get("seconds_this_run"),
+        "cache_seconds": cache.manifest.get("seconds_this_run"),
     }, indent=2))
 
 

@@ -3,7 +3,8 @@
 python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_leg_jump]
     [--mesh-resolution 128] [--repeats 2]
 
-For the first start of an evaluation sequence: the 30-step rollout, one marching-cubes mesh
+For the first start of an evaluation sequence: the 30-step rollout (which keeps every step's
+Frame, so what follows decodes only), one marching-cubes mesh
 (and its queries against the dense grid), one inside test of the prediction at the cube points
 around every registration vertex, the scan's inside fractions of one frame, and one
 scan-to-prediction distance. Each is timed after a warm-up call (compile excluded; the compile
@@ -21,20 +22,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from autoavatar_jax.data.prepare import load_manifest, load_sequence_arrays, simplified_scan
+from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import (
-    EVALUATION_PRESETS,
     ScanFractions,
-    load_registrations,
-    predicted_mesh,
-    rollout,
+    inside_test,
+    frame_at,
+    frame_mesh,
+    reads_before,
     rollout_inputs,
+    rollouts,
     start_frames,
-    step_args,
-    step_points_sdf,
 )
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
-from autoavatar_jax.train import load_run
+from autoavatar_jax.runs import RunDir, load_run
 
 
 def _timed(fn, repeats: int):
@@ -57,47 +57,43 @@ def main():
     parser.add_argument("--mesh-resolution", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
-    train_config, params, context = load_run(args.run, args.cache)
-    cache = args.cache or json.loads(open(f"{args.run}/config.json").read())["cache"]
-    config = train_config.model_config()
-    settings = dataclasses.replace(EVALUATION_PRESETS["quick"], mesh_resolution=args.mesh_resolution)
-    arrays = load_sequence_arrays(cache, args.sequence)
-    history = max(config.pose_frames - 1, config.history)
-    start = int(start_frames(len(arrays["poses"]), history, settings.horizon, settings.every)[0])
+    cache = Cache(args.cache or RunDir(args.run).record()["cache"])
+    avatar, run_config = load_run(args.run, cache)
+    config = avatar.config
+    settings = dataclasses.replace(run_config.evaluation, mesh_resolution=args.mesh_resolution,
+                                   steps=(1, 2, 4, 8, 16, 30))
+    arrays = cache.arrays(args.sequence)
+    start = int(start_frames(len(arrays["poses"]), reads_before(config), settings.horizon, settings.every)[0])
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
                             config, settings.horizon)
-    roll = jax.jit(rollout, static_argnums=(2, 4))
-    (predicted, reference), rollout_first, rollout_seconds = _timed(
-        lambda: roll(params, context, config, inputs, settings.horizon), args.repeats)
+    result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs), args.repeats)
     report = {"method": config.method, "sequence": args.sequence, "start": start,
               "rollout_30_steps_s": rollout_seconds, "rollout_first_call_s": rollout_first}
 
-    mesh, mesh_first, mesh_seconds = _timed(
-        lambda: predicted_mesh(params, context, config, settings, inputs, predicted, reference, 0, 8), args.repeats)
+    frame = frame_at(result, 0, 8)
+    mesh, mesh_first, mesh_seconds = _timed(lambda: frame_mesh(avatar, frame, settings), args.repeats)
     report.update(mesh_s=mesh_seconds, mesh_first_call_s=mesh_first, mesh_faces=int(len(mesh.faces)),
                   mesh_query_ratio=round(mesh.queries / mesh.dense_queries, 4))
-    scan_vertices, _ = simplified_scan(cache, args.sequence, start + 7)
+    scan_vertices, _ = cache.scan(args.sequence, start + 7)
     _, _, distance_seconds = _timed(lambda: scan_to_prediction_mm(scan_vertices, mesh.vertices, mesh.faces),
                                     args.repeats)
     report.update(scan_to_prediction_s=distance_seconds, scan_vertices=int(len(scan_vertices)))
 
-    registrations, skipped = load_registrations(cache, [args.sequence])
+    registrations, skipped = cache.registrations([args.sequence])
     if registrations is None:
         report["volume_change"] = f"skipped: {skipped}"
     else:
         offsets = cube_offsets(settings.seed, settings.cube_points, settings.cube_size)
         centers = jnp.asarray(registrations[args.sequence][start + 7], jnp.float32)
         points = (centers[:, None, :] + jnp.asarray(offsets, jnp.float32)[None]).reshape(-1, 3)
-        inside = jax.jit(lambda a, p: step_points_sdf(config)(a, p) < 0)
-        arguments = step_args(params, context, inputs, predicted, reference, 0, 8)
-        _, inside_first, inside_seconds = _timed(lambda: inside(arguments, points), args.repeats)
+        _, inside_first, inside_seconds = _timed(lambda: inside_test(avatar, frame, points), args.repeats)
         scan = ScanFractions(cache, registrations, offsets)
         started = time.perf_counter()
         scan(args.sequence, start + 7)
         report.update(prediction_inside_test_s=inside_seconds, prediction_inside_first_call_s=inside_first,
                       inside_points=int(points.shape[0]),
                       scan_inside_fractions_s=round(time.perf_counter() - started, 3))
-    report["frames_in_cache"] = sum(s["frames"] for s in load_manifest(cache)["sequences"].values())
+    report["frames_in_cache"] = sum(s["frames"] for s in cache.sequences.values())
     print(json.dumps(report, indent=1))
 
 

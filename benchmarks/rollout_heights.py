@@ -20,17 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from autoavatar_jax.data.prepare import load_sequence_arrays
-from autoavatar_jax.evaluate import (
-    evaluation_ranges,
-    height_errors,
-    rollout,
-    rollout_inputs,
-    start_frames,
-    step_sdf,
-)
-from autoavatar_jax.model.autoavatar import encode_heights
-from autoavatar_jax.train import load_run
+from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.evaluate import height_errors, reads_before, rollout_inputs, rollouts, start_frames
+from autoavatar_jax.runs import load_run
+
+
+@jax.jit
+def encoded_frames(avatar, frames):
+    """Each frame's surface as heights: (S,K,...) frames -> (S,K,N)."""
+    return jax.vmap(jax.vmap(avatar.encode))(frames)
 
 
 def main():
@@ -40,45 +38,32 @@ def main():
     parser.add_argument("--horizon", type=int, default=4)
     parser.add_argument("--max-starts", type=int, default=4)
     args = parser.parse_args()
+    cache = Cache(args.cache)
     report = {}
     for run in args.runs:
-        config, params, context = load_run(run, args.cache)
-        model_config = config.model_config()
-        roll = jax.jit(rollout, static_argnums=(2, 4))
-
-        @jax.jit
-        def heights_of_steps(params, poses, history, predicted, reference):
-            def one(poses, history, predicted, reference):
-                return jnp.stack([
-                    encode_heights(context, step_sdf(params, context, model_config, poses, history, predicted,
-                                                     reference, k), poses[model_config.pose_frames - 2 + k],
-                                   model_config)
-                    for k in range(1, args.horizon + 1)
-                ])
-            return jax.vmap(one)(poses, history, predicted, reference)
-
+        avatar, config = load_run(run, cache)
+        model = avatar.config
         for split in ("interpolation", "extrapolation"):
             started = time.perf_counter()
             errors, body = [], []
-            for name, start, stop in evaluation_ranges(args.cache, split):
-                arrays = load_sequence_arrays(args.cache, name)
+            for name, start, stop in cache.split(split):
+                arrays = cache.arrays(name)
                 poses, heights = np.asarray(arrays["poses"]), np.asarray(arrays["heights"])
-                firsts = start + start_frames(stop - start, model_config.pose_frames - 1, horizon=args.horizon)
+                firsts = start + start_frames(stop - start, reads_before(model), args.horizon, config.evaluation.every)
                 firsts = firsts[: args.max_starts]
-                inputs = rollout_inputs(poses, heights, firsts, model_config, args.horizon)
-                predicted, reference = roll(params, context, model_config, inputs, args.horizon)
-                if not model_config.uses_heights:
-                    predicted = heights_of_steps(params, inputs.poses, inputs.history, predicted, reference)
+                inputs = rollout_inputs(poses, heights, firsts, model, args.horizon)
+                result = rollouts(avatar, inputs)
+                predicted = result.heights if model.uses_heights else encoded_frames(avatar, result.frames)
                 truth = jnp.asarray(np.stack([heights[f : f + args.horizon] for f in firsts]))
-                errors.append(np.asarray(height_errors(predicted, truth, model_config.h_min)) * 1000)
-                body.append(np.asarray(height_errors(jnp.zeros_like(truth), truth, model_config.h_min)) * 1000)
+                errors.append(np.asarray(height_errors(predicted, truth, model.h_min)) * 1000)
+                body.append(np.asarray(height_errors(jnp.zeros_like(truth), truth, model.h_min)) * 1000)
             entry = {
                 "height_error_mm": {str(k + 1): round(float(v), 3) for k, v in enumerate(np.mean(errors, axis=0))},
                 "body_mm": {str(k + 1): round(float(v), 3) for k, v in enumerate(np.mean(body, axis=0))},
                 "seconds": round(time.perf_counter() - started, 1),
             }
-            report.setdefault(split, {})[config.method] = entry
-            print(json.dumps({"method": config.method, "split": split, **entry}), flush=True)
+            report.setdefault(split, {})[model.method] = entry
+            print(json.dumps({"method": model.method, "split": split, **entry}), flush=True)
     print(json.dumps(report, indent=1))
 
 

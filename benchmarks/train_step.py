@@ -21,35 +21,36 @@ import time
 import jax
 import numpy as np
 
+from autoavatar_jax.configs import get_config
+from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import device_cache_from_arrays, with_rollout
-from autoavatar_jax.data.prepare import load_manifest, load_sequence_arrays
 from autoavatar_jax.model.autoavatar import METHODS
-from autoavatar_jax.train import init_state, load_training_data, make_train_step, preset_config
+from autoavatar_jax.train import init_state, load_training_data, train_step
 
 
-def stand_in_caches(cache_dir, config, sequences: int):
+def stand_in_caches(cache: Cache, config, sequences: int):
     """Stage 1 and 2 DeviceCaches of the first `sequences` training sequences, with every
     frame's point pool tiled up to what the config draws."""
-    manifest = load_manifest(cache_dir)
-    names = list(dict.fromkeys(name for name, _, _ in manifest["split"]["train"]))[:sequences]
-    need = max(max(config.stage1_points[:2]), max(config.stage2_points[:2]))
+    names = list(dict.fromkeys(name for name, _, _ in cache.split("train")))[:sequences]
+    train = config.train
+    need = max(max(train.stage1_points[:2]), max(train.stage2_points[:2]))
     arrays = {}
     for name in names:
-        loaded = {k: np.asarray(v) for k, v in load_sequence_arrays(cache_dir, name).items()}
+        loaded = {k: np.asarray(v) for k, v in cache.arrays(name).items()}
         repeats = -(-need // loaded["points"].shape[1])
         for key in ("points", "normals"):
             loaded[key] = np.tile(loaded[key], (1, repeats, 1))
         arrays[name] = loaded
-    history = config.model_config().pose_frames - 1
+    history = config.model.pose_frames - 1
     ranges = [(name, 0, arrays[name]["poses"].shape[0]) for name in names]
     stage1 = device_cache_from_arrays(arrays, ranges, history=history, rollout=1)
-    return {1: stage1, 2: with_rollout(stage1, config.rollout)}
+    return {1: stage1, 2: with_rollout(stage1, train.rollout)}
 
 
 def time_stage(config, stage: int, data, caches, steps: int) -> dict:
     device = jax.devices()[0]
     state, context, cache = jax.device_put((init_state(config, data.context), data.context, caches[stage]), device)
-    step = make_train_step(config, stage)
+    step = train_step(config, stage)
     started = time.perf_counter()
     state, _ = step(state, cache, context)
     jax.block_until_ready(state)
@@ -61,8 +62,7 @@ def time_stage(config, stage: int, data, caches, steps: int) -> dict:
     for _ in range(steps):
         state, _ = step(state, cache, context)
     jax.block_until_ready(state)
-    return {"compile_and_first_step_s": round(first, 2), "seconds_per_step": round((time.perf_counter() - started) / steps, 3),
-            "traces": step._cache_size()}
+    return {"compile_and_first_step_s": round(first, 2), "seconds_per_step": round((time.perf_counter() - started) / steps, 3)}
 
 
 def main():
@@ -77,15 +77,16 @@ def main():
     results = []
     for preset in args.presets.split(","):
         for method in args.methods.split(","):
-            config = preset_config(preset, method=method)
-            data = load_training_data(args.cache, config)
-            caches = stand_in_caches(args.cache, config, args.sequences)
+            config = get_config(preset, method=method)
+            cache = Cache(args.cache)
+            data = load_training_data(cache, config)
+            caches = stand_in_caches(cache, config, args.sequences)
             for stage in (int(s) for s in args.stages.split(",")):
                 entry = {"preset": preset, "method": method, "stage": stage,
-                         "points": list(config.stage1_points if stage == 1 else config.stage2_points),
-                         "uv_resolution": config.uv_resolution, "neighbours": config.neighbours,
-                         "decoder_hidden": config.decoder_hidden,
-                         "rollout": 1 if stage == 1 else config.rollout,
+                         "points": list(config.train.stage1_points if stage == 1 else config.train.stage2_points),
+                         "uv_resolution": config.model.uv_resolution, "neighbours": config.model.neighbours,
+                         "decoder_hidden": config.model.decoder_hidden,
+                         "rollout": 1 if stage == 1 else config.train.rollout,
                          **time_stage(config, stage, data, caches, args.steps)}
                 print(json.dumps(entry), flush=True)
                 results.append(entry)

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import os
 import pickle
 import sys
@@ -45,26 +44,20 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from autoavatar_jax import render
-from autoavatar_jax.body.model import SMPL_NUM_JOINTS, SMPL_POSE_DIM, BodyModel
+from autoavatar_jax import files, render
+from autoavatar_jax.body.model import SMPL_NUM_JOINTS, SMPL_POSE_DIM, BodyModel, pose_body
+from autoavatar_jax.configs import EvaluationConfig
 from autoavatar_jax.data import formats, motions
-from autoavatar_jax.data.prepare import pose_body
-from autoavatar_jax.evaluate import (
-    EVALUATION_PRESETS,
-    RolloutInputs,
-    jitted_rollout,
-    predicted_mesh,
-    step_sdf,
-)
+from autoavatar_jax.evaluate import RolloutInputs, frame_at, frame_mesh, rollouts
 from autoavatar_jax.meshing import MeshResult
 from autoavatar_jax.metrics import closest_distances
-from autoavatar_jax.model.autoavatar import PAPER_NAMES, BodyContext, ModelConfig, encode_heights
-from autoavatar_jax.train import config_from_record, load_run
+from autoavatar_jax.model.autoavatar import PAPER_NAMES, Frame, ModelConfig
+from autoavatar_jax.model.avatar import Avatar, Rollout
+from autoavatar_jax.runs import RunDir, load_run
 
 SYNTHETIC_PREFIX = "synthetic:"
 AIST_KEYS = ("smpl_poses", "smpl_trans", "smpl_scaling")
@@ -83,29 +76,19 @@ class Motion(NamedTuple):
     fps: float
 
 
-class Run(NamedTuple):
-    """A trained run: its directory, model config, parameters and body context."""
-
-    path: Path
-    config: ModelConfig
-    params: dict
-    context: BodyContext
-
-
 @dataclasses.dataclass(frozen=True)
 class Segment:
-    """Frames first .. first+K-1 of a motion, predicted by one rollout (one start) of `run`:
-    inputs, predicted (1,K,N) and reference (1,N,C') as `evaluate.rollout` gives them."""
+    """Frames first .. first+K-1 of a motion, predicted by one rollout (one start) of
+    `avatar`: its inputs and its Rollout (heights (1,K,N), frames leading with (1,K))."""
 
-    run: Run
+    avatar: Avatar
     first: int
     inputs: RolloutInputs
-    predicted: jax.Array
-    reference: jax.Array
+    result: Rollout
 
     @property
     def num_frames(self) -> int:
-        return int(self.predicted.shape[1])
+        return int(self.result.heights.shape[1])
 
 
 # --- motions -------------------------------------------------------------------------------
@@ -249,43 +232,34 @@ def motion_inputs(poses, first: int, config: ModelConfig, num_vertices: int, his
     padded = np.concatenate([np.repeat(poses[:1], before, axis=0), poses])
     if history is None:
         history = np.zeros((config.history, num_vertices), np.float32)
-    return RolloutInputs(jnp.asarray(padded[first:][None]), jnp.asarray(history, jnp.float32)[None])
+    return RolloutInputs(jax.numpy.asarray(padded[first:][None]), jax.numpy.asarray(history, np.float32)[None])
 
 
-
-def predict_segment(run: Run, poses, first: int = 0, history=None) -> Segment:
-    """`run`'s rollout over frames first .. L-1 of poses (L,75), reading history (T,N)
+def predict_segment(avatar: Avatar, poses, first: int = 0, history=None) -> Segment:
+    """The avatar's rollout over frames first .. L-1 of poses (L,75), reading history (T,N)
     before `first` ('ours') or none."""
-    inputs = motion_inputs(poses, first, run.config, run.context.body.num_vertices, history)
-    predicted, reference = jitted_rollout(run.params, run.context, run.config, inputs, len(poses) - first)
-    return Segment(run, first, inputs, predicted, reference)
+    inputs = motion_inputs(poses, first, avatar.config, avatar.context.body.num_vertices, history)
+    return Segment(avatar, first, inputs, rollouts(avatar, inputs))
 
 
-@functools.partial(jax.jit, static_argnums=(2, 7))
-def _encoded_steps(params, context, config, inputs, predicted, reference, target_context, target_config):
-    """Heights (K,N) of the SDF of every step of a one-start rollout, encoded for the target
-    model along its posed body's normals."""
-    poses = inputs.poses[0]
-
-    def encode(step):
-        sdf = step_sdf(params, context, config, poses, inputs.history[0], predicted[0], reference[0], step)
-        pose = jax.lax.dynamic_index_in_dim(poses, config.pose_frames - 2 + step, keepdims=False)
-        return encode_heights(target_context, sdf, pose, target_config)
-
-    return jax.vmap(encode)(jnp.arange(1, predicted.shape[1] + 1))
+@jax.jit
+def _encoded_steps(source: Avatar, frames: Frame, poses, target: Avatar):
+    """Heights (K,N) of the surfaces of K frames of `source`, encoded for `target` along its
+    body posed by poses (K,75)."""
+    return jax.vmap(lambda frame, pose: target.heights_of(functools.partial(source.sdf, frame), pose))(frames, poses)
 
 
-def history_from(segment: Segment, target: Run):
+def history_from(segment: Segment, target: Avatar):
     """The height history (K,N) that `target` ('ours') reads from the K frames a baseline
-    predicted: each frame's SDF as `predicted_mesh` meshes it (extremities held at the first
+    predicted: each frame's SDF as `segment_meshes` meshes it (extremities held at the first
     frame's), re-encoded in the target's height convention, as its own rollout re-encodes
     its predictions."""
-    run = segment.run
-    return _encoded_steps(run.params, run.context, run.config, segment.inputs, segment.predicted,
-                          segment.reference, target.context, target.config)
+    frames = jax.tree_util.tree_map(lambda x: x[0], segment.result.frames)
+    poses = segment.inputs.poses[0, segment.avatar.config.pose_frames - 1 :]
+    return _encoded_steps(segment.avatar, frames, poses, target)
 
 
-def predict(avatar: Run, poses, baseline: Run | None = None) -> list[Segment]:
+def predict(avatar: Avatar, poses, baseline: Avatar | None = None) -> list[Segment]:
     """The segments predicting every frame of poses (L,75): one rollout of a
     non-autoregressive avatar, or for 'ours' the baseline's first T frames then Ours' rollout
     from the heights of those."""
@@ -298,13 +272,10 @@ def predict(avatar: Run, poses, baseline: Run | None = None) -> list[Segment]:
     return [head, predict_segment(avatar, poses, frames, history_from(head, avatar))]
 
 
-def segment_meshes(segment: Segment, settings):
+def segment_meshes(segment: Segment, settings: EvaluationConfig):
     """Yields (frame, MeshResult) for every frame of the segment."""
-    run = segment.run
     for step in range(1, segment.num_frames + 1):
-        mesh = predicted_mesh(run.params, run.context, run.config, settings, segment.inputs, segment.predicted,
-                              segment.reference, 0, step)
-        yield segment.first + step - 1, mesh
+        yield segment.first + step - 1, frame_mesh(segment.avatar, frame_at(segment.result, 0, step), settings)
 
 
 # --- output --------------------------------------------------------------------------------
@@ -312,7 +283,7 @@ def segment_meshes(segment: Segment, settings):
 
 def write_ply(path, vertices, faces) -> None:
     """Writes a mesh, vertices (V,3) and faces (F,3), as a binary PLY, atomically."""
-    with formats.atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         # The temporary name ends in .tmp, so the format is named explicitly.
         trimesh.Trimesh(vertices, faces, process=False).export(tmp, file_type="ply")
 
@@ -337,11 +308,6 @@ def render_frames(meshes: list[MeshResult], poses, body: BodyModel, labels: list
     return pictures
 
 
-def _write_json(path: Path, record: dict) -> None:
-    with formats.atomic_path(path) as tmp, open(tmp, "w") as f:
-        f.write(json.dumps(record, indent=2))
-
-
 def _remove_stale_frames(frames_dir: Path, written: set) -> None:
     # A previous animation in the same folder (longer, or with surfaces where this one has
     # none) must not leave PLYs that look like this one's.
@@ -350,13 +316,13 @@ def _remove_stale_frames(frames_dir: Path, written: set) -> None:
             path.unlink()
 
 
-def animate(avatar: Run, motion: Motion, out: Path, baseline: Run | None, mesh_resolution: int, fps: float,
-            show_progress: bool = True) -> dict:
-    """Predicts, meshes and renders every frame of the motion into `out`; returns the
-    animation.json record."""
+def animate(avatar: Avatar, motion: Motion, out: Path, baseline: Avatar | None, settings: EvaluationConfig,
+            fps: float, show_progress: bool = True, sources: dict | None = None) -> dict:
+    """Predicts, meshes (settings: the grid) and renders every frame of the motion into `out`;
+    returns the animation.json record. sources {"run": path, "pose_run": path or None} are
+    recorded."""
     started = time.perf_counter()
     check_motion(motion, avatar.config)
-    settings = dataclasses.replace(EVALUATION_PRESETS["quick"], mesh_resolution=mesh_resolution)
     segments = predict(avatar, motion.poses, baseline)
     frames_dir = out / "frames"
     frames_dir.mkdir(parents=True, exist_ok=True)
@@ -364,7 +330,7 @@ def animate(avatar: Run, motion: Motion, out: Path, baseline: Run | None, mesh_r
     with tqdm(total=len(motion.poses), desc=f"animate {avatar.config.method}", unit="frame",
               disable=not show_progress) as bar:
         for segment in segments:
-            method = segment.run.config.method
+            method = segment.avatar.config.method
             for frame, mesh in segment_meshes(segment, settings):
                 if len(mesh.faces):
                     name = f"frame_{frame:06d}.ply"
@@ -384,16 +350,16 @@ def animate(avatar: Run, motion: Motion, out: Path, baseline: Run | None, mesh_r
         "motion": {"source": motion.source, "format": motion.kind, "fps": motion.fps},
         "frames": len(motion.poses),
         "method": avatar.config.method,
-        "run": str(avatar.path.absolute()),
-        "pose_run": str(baseline.path.absolute()) if avatar.config.uses_heights else None,
+        "run": (sources or {}).get("run"),
+        "pose_run": (sources or {}).get("pose_run") if avatar.config.uses_heights else None,
         "history_frames_from_pose_run": segments[0].num_frames if avatar.config.uses_heights else 0,
-        "mesh_resolution": mesh_resolution,
+        "mesh_resolution": settings.mesh_resolution,
         "gif_fps": fps,
         "seconds": round(time.perf_counter() - started, 2),
         "empty_frames": empty,
         "per_frame": per_frame,
     }
-    _write_json(out / "animation.json", record)
+    files.write_json(out / "animation.json", record)
     return record
 
 
@@ -402,16 +368,7 @@ def animate(avatar: Run, motion: Motion, out: Path, baseline: Run | None, mesh_r
 
 def recorded_config(run: Path) -> ModelConfig:
     """The model config RUN/config.json records: what a run is, known before the slow load."""
-    path = run / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: {run} is not a training run (python -m autoavatar_jax.train)")
-    return config_from_record(json.loads(path.read_text())).model_config()
-
-
-def load(path: Path) -> Run:
-    """The finished training run in `path` (`train.load_run`)."""
-    config, params, context = load_run(path)
-    return Run(path, config.model_config(), params, context)
+    return RunDir(run).config().model
 
 
 def pose_run_for(run: Path, config: ModelConfig, pose_run: Path | None) -> Path | None:
@@ -430,24 +387,27 @@ def pose_run_for(run: Path, config: ModelConfig, pose_run: Path | None) -> Path 
     return pose_run
 
 
-def check_baseline(avatar: Run, baseline: Run) -> None:
+def check_baseline(avatar: Avatar, baseline: Avatar, baseline_path: Path) -> None:
     """Raises a ValueError unless `baseline` can start `avatar`: non-autoregressive, same body."""
     if baseline.config.uses_heights:
-        raise ValueError(f"--pose-run {baseline.path} is an {baseline.config.method} run; ours starts from a "
+        raise ValueError(f"--pose-run {baseline_path} is an {baseline.config.method} run; ours starts from a "
                          "non-autoregressive baseline (pose)")
     same_body = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in (
         (avatar.context.body.v_template, baseline.context.body.v_template),
         (avatar.context.body.faces, baseline.context.body.faces)))
     if not same_body:
-        raise ValueError(f"{baseline.path} was trained on another body than {avatar.path}")
+        raise ValueError(f"{baseline_path} was trained on another body than the avatar")
 
 
-def _check_resolution(resolution: int) -> None:
-    start = EVALUATION_PRESETS["quick"].start_resolution
-    ratio = resolution // start
-    if resolution < start or resolution % start or ratio & (ratio - 1):
-        raise ValueError(f"--mesh-resolution must be {start} times a power of two (16, 32, 64, 128, 256, ...), "
-                         f"got {resolution}")
+def mesh_settings(run: Path, resolution: int) -> EvaluationConfig:
+    """The run's own evaluation grid settings at another resolution."""
+    try:
+        return dataclasses.replace(RunDir(run).config().evaluation, mesh_resolution=resolution)
+    except ValueError as error:
+        if "mesh_resolution" not in str(error):
+            raise
+        raise ValueError(f"--mesh-resolution must be 16 times a power of two (16, 32, 64, 128, 256, ...), "
+                         f"got {resolution}") from None
 
 
 def _default_out(run: Path, spec: str) -> Path:
@@ -476,7 +436,7 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        _check_resolution(args.mesh_resolution)
+        settings = mesh_settings(args.run, args.mesh_resolution)
         if not args.fps > 0:
             raise ValueError(f"--fps must be positive, got {args.fps}")
         # Everything that can be checked without the runs is, before their slow load. An
@@ -486,11 +446,11 @@ def main(argv=None) -> int:
         motion = None if motion_kind(args.motion) == "amass" else read_motion(args.motion, frames=args.frames)
         if motion is not None:
             check_motion(motion, config)
-        avatar = load(args.run)
+        avatar, _ = load_run(args.run)
         baseline = None
         if pose_run is not None:
-            baseline = load(pose_run)
-            check_baseline(avatar, baseline)
+            baseline, _ = load_run(pose_run)
+            check_baseline(avatar, baseline, pose_run)
         if motion is None:
             motion = read_motion(args.motion, np.asarray(avatar.context.body.rest_joints())[0], args.frames)
         if abs(motion.fps - motions.FPS) > 1e-6:
@@ -498,7 +458,9 @@ def main(argv=None) -> int:
                   f"{motions.FPS:g} fps, one pose per frame, so its soft tissue moves as if the motion played "
                   f"at {motions.FPS:g} fps", file=sys.stderr)
         out = args.out or _default_out(args.run, args.motion)
-        record = animate(avatar, motion, out, baseline, args.mesh_resolution, args.fps, show_progress=not args.quiet)
+        sources = {"run": str(args.run.absolute()), "pose_run": None if pose_run is None else str(pose_run.absolute())}
+        record = animate(avatar, motion, out, baseline, settings, args.fps, show_progress=not args.quiet,
+                         sources=sources)
     except (ValueError, FileNotFoundError, KeyError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -19,7 +19,6 @@ DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped o
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shutil
 import sys
@@ -30,37 +29,22 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from autoavatar_jax import files
+from autoavatar_jax.body.model import pose_body
+from autoavatar_jax.configs import ExperimentConfig, get_config, record_differences
 from autoavatar_jax.data import formats
-from autoavatar_jax.data.prepare import (
-    load_manifest,
-    load_sequence_arrays,
-    load_subject_body,
-    pose_body,
-    prepare_cache,
-    simplified_scan,
-)
+from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.data.prepare import prepare_cache
 from autoavatar_jax.data.synthetic4d import SUBJECT as SYNTHETIC_SUBJECT
 from autoavatar_jax.data.synthetic4d import generate_subject
-from autoavatar_jax.evaluate import (
-    EVALUATION_PRESETS,
-    REPORTED_STEPS,
-    START_EVERY,
-    ScanFractions,
-    count_scored,
-    evaluate_sequence,
-    evaluation_ranges,
-    load_registrations,
-    summarise,
-)
+from autoavatar_jax.evaluate import ScanFractions, count_records, evaluate_sequence, summarise
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.autoavatar import METHODS, PAPER_NAMES
-from autoavatar_jax.train import Checkpoints, load_run, preset_config, train
+from autoavatar_jax.runs import RunDir, load_run
+from autoavatar_jax.train import train
 from experiments import report
 
 DEFAULT_METHODS = ("ours", "pose_dpose", "pose")
-# Synthetic sequences are capped for the quick preset so that the whole experiment fits a
-# laptop: 120 frames each still gives every set rollouts of the full 30 steps.
-QUICK_SYNTHETIC_FRAMES = 120
 NUM_STAGES = 5
 
 
@@ -78,12 +62,13 @@ def parse_args(argv=None):
     parser.add_argument("--force", action="store_true",
                         help="start over in an --out made with another configuration")
     parser.add_argument("--frames", type=int, default=None,
-                        help=f"cap synthetic sequences at N frames (quick default {QUICK_SYNTHETIC_FRAMES})")
+                        help="cap synthetic sequences at N frames (data.frames; quick 120, which keeps full "
+                             "30-step rollouts on every set)")
     parser.add_argument("--stage1-steps", type=int, default=None, help="override the preset's stage 1 steps")
     parser.add_argument("--stage2-steps", type=int, default=None, help="override the preset's stage 2 steps")
-    parser.add_argument("--steps", type=str, default=",".join(map(str, REPORTED_STEPS)),
-                        help="reported rollout steps; the last is the horizon")
-    parser.add_argument("--start-every", type=int, default=START_EVERY, help="frames between rollout starts")
+    parser.add_argument("--steps", type=str, default=None,
+                        help="reported rollout steps, comma-separated; the last is the horizon (default 1,2,4,8,16,30)")
+    parser.add_argument("--start-every", type=int, default=None, help="frames between rollout starts (default 20)")
     parser.add_argument("--mesh-resolution", type=int, default=None,
                         help="marching-cubes cells on the longest axis (quick 128, paper 256)")
     parser.add_argument("--uv-resolution", type=int, default=None,
@@ -129,32 +114,33 @@ def _subject(args) -> str:
     return args.subject
 
 
-def _settings(args, subject: str) -> dict:
-    frames = args.frames
-    if frames is None and args.data_root is None and args.preset == "quick":
-        frames = QUICK_SYNTHETIC_FRAMES
-    evaluation = dataclasses.replace(
-        EVALUATION_PRESETS[args.preset],
-        steps=tuple(int(s) for s in args.steps.split(",")),
-        every=int(args.start_every),
-        **({"mesh_resolution": args.mesh_resolution} if args.mesh_resolution else {}),
+def experiment_config(args) -> ExperimentConfig:
+    """The configuration the arguments ask for: the preset with the flags' overrides."""
+    steps = None
+    if args.steps is not None:
+        try:
+            steps = tuple(int(s) for s in args.steps.split(","))
+        except ValueError:
+            raise ValueError(f"--steps takes comma-separated rollout steps, e.g. 1,2,4,8; got {args.steps!r}") from None
+    return get_config(
+        args.preset,
+        data=dict(frames=args.frames),
+        model=dict(uv_resolution=args.uv_resolution),
+        train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
+                   stage1_points=_point_counts(args.points, "--points"),
+                   stage2_points=_point_counts(args.rollout_points, "--rollout-points")),
+        evaluation=dict(steps=steps, every=args.start_every, mesh_resolution=args.mesh_resolution),
     )
-    settings = {
-        "subject": subject,
-        "preset": args.preset,
-        "data_root": None if args.data_root is None else str(args.data_root.absolute()),
-        "frames": frames,
-        "stage1_steps": args.stage1_steps,
-        "stage2_steps": args.stage2_steps,
-        "uv_resolution": args.uv_resolution,
-        "stage1_points": _point_counts(args.points, "--points"),
-        "stage2_points": _point_counts(args.rollout_points, "--rollout-points"),
-        "evaluation": dataclasses.asdict(evaluation),
-    }
-    return json.loads(json.dumps(settings))
 
 
-def _point_counts(text: str | None, flag: str) -> list[int] | None:
+def _record(args, subject: str, config: ExperimentConfig) -> dict:
+    """What OUT/experiment.json holds: the subject, where its data is, the whole configuration
+    (the methods' runs record their own)."""
+    return {"subject": subject, "data_root": None if args.data_root is None else str(args.data_root.absolute()),
+            "config": config.to_json()}
+
+
+def _point_counts(text: str | None, flag: str) -> tuple[int, int, int] | None:
     if text is None:
         return None
     try:
@@ -163,16 +149,15 @@ def _point_counts(text: str | None, flag: str) -> list[int] | None:
         counts = []
     if len(counts) != 3 or min(counts) < 1:
         raise ValueError(f"{flag} takes three positive counts, surface,perturbed,uniform; got {text!r}")
-    return counts
+    return tuple(counts)
 
 
-def _claim(out: Path, settings: dict, force: bool) -> None:
+def _claim(out: Path, record: dict, force: bool) -> None:
     """Records the configuration in OUT/experiment.json; refuses another one unless force,
     which deletes what was made with it."""
     path = out / "experiment.json"
     if path.exists():
-        recorded = json.loads(path.read_text())
-        differences = [f"{k}: {recorded.get(k)!r} there, {v!r} now" for k, v in settings.items() if recorded.get(k) != v]
+        differences = record_differences(json.loads(path.read_text()), record)
         if differences and not force:
             raise ValueError(f"{out} holds an experiment with another configuration ({'; '.join(differences)}); "
                              "pass --force to start over there, or choose another --out")
@@ -182,19 +167,19 @@ def _claim(out: Path, settings: dict, force: bool) -> None:
             (out / "timings.json").unlink(missing_ok=True)
             for stale in out.glob("cache-*"):
                 shutil.rmtree(stale, ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
-    report.write_text(path, json.dumps(settings, indent=2))
+    files.write_json(path, record)
 
 
 def run(args) -> int:
     """Runs every stage for parsed arguments; returns the exit status."""
     methods = _methods(args.methods)
     subject = _subject(args)
-    settings = _settings(args, subject)
+    config = experiment_config(args)
     if args.data_root is not None:
         formats.list_sequences(args.data_root, subject)
     out = args.out or Path("runs") / f"dfaust-{subject}"
-    _claim(out, settings, args.force)
+    record = _record(args, subject, config)
+    _claim(out, record, args.force)
     show = not args.quiet
     timings_path = out / "timings.json"
     timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
@@ -205,13 +190,13 @@ def run(args) -> int:
         if skipped_if_done and stage in timings:
             return
         timings[stage] = round(time.perf_counter() - started, 2)
-        report.write_text(timings_path, json.dumps(timings, indent=2))
+        files.write_json(timings_path, timings)
 
     started = time.perf_counter()
     if args.data_root is None:
         data_root = out / "data"
         print(f"[1/{NUM_STAGES}] 4D data: synthetic subject {subject} in {data_root}", flush=True)
-        summary = generate_subject(data_root, frames=settings["frames"], show_progress=show)
+        summary = generate_subject(data_root, frames=config.data.frames, show_progress=show)
         for name, s in summary["sequences"].items():
             print(f"      {name:22s} {s['frames']:4d} frames, soft tissue peak {s['dynamic_peak_mm']:4.1f} mm")
     else:
@@ -220,21 +205,22 @@ def run(args) -> int:
     timed("data", started, skipped_if_done=True)
 
     started = time.perf_counter()
-    cache = out / f"cache-{args.preset}"
-    print(f"[2/{NUM_STAGES}] preprocessing into {cache}", flush=True)
-    manifest = prepare_cache(data_root, subject, cache, preset=args.preset, show_progress=show, force=args.force)
-    frames = sum(s["frames"] for s in manifest["sequences"].values())
-    print(f"      {len(manifest['sequences'])} sequences, {frames} frames")
+    cache_dir = out / f"cache-{args.preset}"
+    print(f"[2/{NUM_STAGES}] preprocessing into {cache_dir}", flush=True)
+    prepare_cache(data_root, subject, cache_dir, config, show_progress=show, force=args.force)
+    cache = Cache(cache_dir)
+    frames = sum(s["frames"] for s in cache.sequences.values())
+    print(f"      {len(cache.sequences)} sequences, {frames} frames")
     timed("preprocessing", started, skipped_if_done=True)
 
     for method in methods:
         started = time.perf_counter()
         print(f"[3/{NUM_STAGES}] training {method}", flush=True)
-        if _train_method(cache, out / "train" / method, settings, method, args.resume, show):
+        if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show):
             timed(f"training {method}", started)
 
-    evaluation = dataclasses.replace(EVALUATION_PRESETS["quick"], **settings["evaluation"])
-    registrations, skipped = _registrations(cache)
+    evaluation = config.evaluation
+    registrations, skipped = cache.registrations([name for split in report.SETS for name, _, _ in cache.split(split)])
     if skipped:
         warnings.warn(f"volume-change metric skipped: {skipped}", stacklevel=1)
     scan_fractions = None
@@ -248,7 +234,7 @@ def run(args) -> int:
         if registrations is not None and scan_fractions is None:
             offsets = cube_offsets(evaluation.seed, evaluation.cube_points, evaluation.cube_size)
             scan_fractions = ScanFractions(cache, registrations, offsets)
-        _evaluate_method(cache, out, settings, method, evaluation, scan_fractions, show)
+        _evaluate_method(cache, out, config.with_method(method), scan_fractions, show)
         timed(f"evaluation {method}", started)
 
     started = time.perf_counter()
@@ -260,142 +246,105 @@ def run(args) -> int:
             results[name][PAPER_NAMES[method]] = scores[name]
     _render(cache, out, methods, evaluation)
     timed("report", started)
-    report_settings = {**settings, "methods": methods, "volume_change_skipped": skipped, "timings": timings}
+    report_settings = {"subject": subject, "preset": config.preset, "data_root": record["data_root"],
+                       "evaluation": record["config"]["evaluation"], "config": record["config"], "methods": methods,
+                       "volume_change_skipped": skipped, "timings": timings}
     report.write_results(out, results, report_settings)
     print((out / "results.md").read_text())
     print(f"results in {out / 'results.md'}, {out / 'results.json'}, {out / 'error_vs_rollout.png'}, {out / 'renders'}")
     return 0
 
 
-def _train_config(settings: dict, method: str):
-    points = {k: tuple(settings[k]) for k in ("stage1_points", "stage2_points") if settings.get(k)}
-    return preset_config(settings["preset"], method=method, stage1_steps=settings["stage1_steps"],
-                         stage2_steps=settings["stage2_steps"], uv_resolution=settings.get("uv_resolution"),
-                         **points)
-
-
-def _train_method(cache, run_dir: Path, settings: dict, method: str, resume: bool, show: bool) -> bool:
+def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume: bool, show: bool) -> bool:
     """Trains one method unless its run is finished; True when it trained."""
-    config = _train_config(settings, method)
-    if (run_dir / "config.json").exists():
-        checkpoints = Checkpoints(run_dir)
-        step = checkpoints.latest_step()
-        checkpoints.close()
-        if step == config.total_steps:
+    run = RunDir(run_dir)
+    if run.exists():
+        step = run.latest_step()
+        if step == config.train.total_steps:
             print(f"      finished before ({step} steps): {run_dir}")
             return False
         if not resume:
-            raise ValueError(f"the training of {method} in {run_dir} stopped at step {step} of "
-                             f"{config.total_steps}; pass --resume to continue it")
+            raise ValueError(f"the training of {config.model.method} in {run_dir} stopped at step {step} of "
+                             f"{config.train.total_steps}; pass --resume to continue it")
     state = train(cache, run_dir, config, resume=resume, show_progress=show)
     print(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
     return True
 
 
-def _restore(cache, run_dir: Path, settings: dict, method: str):
-    config, params, context = load_run(run_dir, cache)
-    expected = _train_config(settings, method)
-    if config != expected:
-        raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
-                         "pass --force to start over")
-    return config.model_config(), params, context
-
-
-def _registrations(cache):
-    manifest = load_manifest(cache)
-    names = [name for split in report.SETS for name, _, _ in manifest["split"].get(split, [])]
-    return load_registrations(cache, names)
-
-
-def _evaluate_method(cache, out: Path, settings: dict, method: str, evaluation, scan_fractions, show: bool):
+def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fractions, show: bool) -> None:
     """Scores one method on both sets; writes eval/<method>.json and the meshes of the renders:
     the first start of every sequence at the reported steps, and every step of the first
     extrapolation start (the GIF), all from the evaluation's own rollouts."""
-    config, params, context = _restore(cache, out / "train" / method, settings, method)
-    keep = None if scan_fractions is None else np.asarray(context.extremity) < 0.5
+    method = config.model.method
+    run_dir = out / "train" / method
+    avatar, trained = load_run(run_dir, cache)
+    if trained != config:
+        raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
+                         "pass --force to start over")
+    evaluation = config.evaluation
     gif_name = _gif_sequence(cache)
     every_step = tuple(range(1, evaluation.horizon + 1))
-    scores, meshes = {}, {}
+    scores, meshes = {}, []
     for split in report.SETS:
         started = time.perf_counter()
-        total = count_scored(cache, split, config, evaluation)
-        if split == "extrapolation":
-            total += len(every_step) - len(evaluation.steps)
-        sequences = []
+        total = count_records(cache, split, config.model, evaluation)
+        records = []
         with tqdm(total=total, desc=f"{method} {split}", unit="mesh", disable=not show) as bar:
-            for name, first, stop in evaluation_ranges(cache, split):
-                mesh_steps = every_step if (split, name) == ("extrapolation", gif_name) else evaluation.steps
-                result = evaluate_sequence(params, context, config, cache, name, first, stop, evaluation,
-                                           scan_fractions, keep, mesh_steps=mesh_steps, progress=bar)
-                sequences.append(result)
-                for (start, step), mesh in result.meshes.items():
-                    meshes[f"{split}/{name}/{start}/{step}"] = mesh
-        scores[split] = {**summarise(sequences, evaluation), "seconds": round(time.perf_counter() - started, 1),
-                         "query_ratio": round(sum(s.queries for s in sequences)
-                                              / max(1, sum(s.dense_queries for s in sequences)), 4)}
-    (out / "eval").mkdir(parents=True, exist_ok=True)
-    _save_meshes(out / "eval" / f"{method}-meshes.npz", meshes)
-    report.write_text(out / "eval" / f"{method}.json", json.dumps(scores, indent=2))
+            for name, first, stop in cache.split(split):
+                extra = every_step if (split, name) == ("extrapolation", gif_name) else ()
+                if extra:
+                    bar.total += len(extra) - len(evaluation.steps)
+                for record in evaluate_sequence(avatar, cache, name, first, stop, evaluation, scan_fractions,
+                                                keep_mesh=lambda start_index, step: start_index == 0,
+                                                extra_steps=extra, progress=bar):
+                    records.append(record)
+                    if record.mesh is not None:
+                        meshes.append(report.MeshRecord(split, name, record.start, record.step,
+                                                        record.mesh.vertices, record.mesh.faces))
+        scores[split] = {**summarise(records, evaluation), "seconds": round(time.perf_counter() - started, 1)}
+    report.save_meshes(out / "eval" / f"{method}-meshes.npz", meshes)
+    files.write_json(out / "eval" / f"{method}.json", scores)
 
 
-def _gif_sequence(cache) -> str:
+def _gif_sequence(cache: Cache) -> str:
     """The sequence whose first rollout is shown as a GIF: the first extrapolation one."""
-    return evaluation_ranges(cache, "extrapolation")[0][0]
+    return cache.split("extrapolation")[0][0]
 
 
-def _save_meshes(path: Path, meshes: dict) -> None:
-    arrays = {}
-    for key, (vertices, faces) in meshes.items():
-        arrays[f"{key}/vertices"], arrays[f"{key}/faces"] = vertices, faces
-    with formats.atomic_path(path) as temporary:
-        with open(temporary, "wb") as f:
-            np.savez_compressed(f, **arrays)
-
-
-def _load_meshes(path: Path) -> dict:
-    with np.load(path) as data:
-        keys = {k.rsplit("/", 1)[0] for k in data.files}
-        return {k: (data[f"{k}/vertices"], data[f"{k}/faces"]) for k in keys}
-
-
-def _render(cache, out: Path, methods, evaluation) -> None:
-    """renders/<set>_<sequence>_frame<t>.png for the first start's reported steps, and
+def _render(cache: Cache, out: Path, methods, evaluation) -> None:
+    """renders/<set>_<sequence>_frame<t>_step<s>.png for the first start's reported steps, and
     renders/rollout_<method>.gif."""
-    manifest = load_manifest(cache)
-    body = load_subject_body(manifest["data_root"], manifest["subject"]).model
+    body = cache.body()
     faces = np.asarray(body.faces)
-    meshes = {method: _load_meshes(out / "eval" / f"{method}-meshes.npz") for method in methods}
+    meshes = {method: report.load_meshes(out / "eval" / f"{method}-meshes.npz") for method in methods}
     renders = out / "renders"
     renders.mkdir(parents=True, exist_ok=True)
 
     def fitted(name, t):
-        poses = load_sequence_arrays(cache, name)["poses"]
+        poses = cache.array(name, "poses")
         return pose_body(body, np.asarray(poses[t : t + 1]))[0][0], faces
 
-    def step_of(key):
-        return int(key.rsplit("/", 1)[1])
-
-    keys = sorted({k for m in meshes.values() for k in m})
+    keys = sorted({key for kept in meshes.values() for key in kept})
     shown_steps = {evaluation.steps[0], evaluation.steps[len(evaluation.steps) // 2], evaluation.steps[-1]}
     for key in keys:
-        split, name, start, step = key.split("/")
-        if int(step) not in shown_steps:
+        split, name, start, step = key
+        if step not in shown_steps:
             continue
-        t = int(start) + int(step) - 1
-        predictions = {PAPER_NAMES[m]: meshes[m][key] for m in methods if key in meshes[m]}
-        report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{int(step):02d}.png",
-                                 simplified_scan(cache, name, t), predictions, fitted(name, t),
-                                 f"{name} frame {t}, rollout step {step}")
+        t = start + step - 1
+        predictions = {PAPER_NAMES[m]: (meshes[m][key].vertices, meshes[m][key].faces)
+                       for m in methods if key in meshes[m]}
+        report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{step:02d}.png", cache.scan(name, t),
+                                 predictions, fitted(name, t), f"{name} frame {t}, rollout step {step}")
     gif_name = _gif_sequence(cache)
     for method in methods:
-        gif = sorted((k for k in meshes[method] if k.startswith(f"extrapolation/{gif_name}/")), key=step_of)
+        gif = sorted((m for m in meshes[method].values() if (m.split, m.sequence) == ("extrapolation", gif_name)),
+                     key=lambda m: m.step)
         if len(gif) < evaluation.horizon:
             continue
-        start = int(gif[0].split("/")[2])
-        frames = [start + step_of(k) - 1 for k in gif]
-        report.render_rollout_gif(renders / f"rollout_{method}.gif", [meshes[method][k] for k in gif],
-                                  [simplified_scan(cache, gif_name, t) for t in frames],
-                                  [fitted(gif_name, t) for t in frames])
+        frames = [m.start + m.step - 1 for m in gif]
+        report.render_rollout_gif(renders / f"rollout_{method}.gif", [(m.vertices, m.faces) for m in gif],
+                                  [cache.scan(gif_name, t) for t in frames], [fitted(gif_name, t) for t in frames])
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from autoavatar_jax.data import formats
+from autoavatar_jax import files
 from autoavatar_jax.metrics import closest_distances
 from autoavatar_jax.render import (
     camera_for,
@@ -100,14 +101,9 @@ def markdown_tables(results: dict, settings: dict) -> str:
 def write_results(out: Path, results: dict, settings: dict) -> None:
     """results.json, results.md and error_vs_rollout.png."""
     record = {**results, "settings": settings, "paper_table_1": PAPER_TABLE_1}
-    write_text(out / "results.json", json.dumps(record, indent=2))
-    write_text(out / "results.md", markdown_tables(results, settings))
+    files.write_json(out / "results.json", record)
+    files.write_text(out / "results.md", markdown_tables(results, settings))
     plot_error_vs_rollout(results, out / "error_vs_rollout.png")
-
-
-def write_text(path: Path, text: str) -> None:
-    with formats.atomic_path(path) as temporary, open(temporary, "w") as f:
-        f.write(text)
 
 
 def _soft_tissue_colors(vertices, body_vertices, body_faces, vmax: float) -> np.ndarray:
@@ -141,3 +137,36 @@ def render_rollout_gif(path: Path, meshes: list, scans: list, bodies: list, fps:
                                     render_mesh(v, f, camera, vertex_colors=colors)],
                                    ["scan", f"prediction, step {step} (colour: 0-{vmax * 1000:.0f} mm off the body)"]))
     save_gif(path, frames, fps=fps)
+
+
+class MeshRecord(NamedTuple):
+    """A predicted mesh kept for the renders: the set, sequence, first predicted frame and
+    1-based rollout step it belongs to; vertices (V,3) float32 and faces (F,3) int32."""
+
+    split: str
+    sequence: str
+    start: int
+    step: int
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    @property
+    def key(self) -> tuple[str, str, int, int]:
+        return self.split, self.sequence, self.start, self.step
+
+
+def save_meshes(path: Path, meshes: list[MeshRecord]) -> None:
+    """An npz of every mesh's arrays and, as JSON, what each one is."""
+    arrays = {"records": np.array(json.dumps([[m.split, m.sequence, m.start, m.step] for m in meshes]))}
+    for i, mesh in enumerate(meshes):
+        arrays[f"vertices_{i}"], arrays[f"faces_{i}"] = mesh.vertices, mesh.faces
+    files.write_npz(path, arrays, compressed=True)
+
+
+def load_meshes(path: Path) -> dict[tuple, MeshRecord]:
+    """The meshes `save_meshes` wrote, keyed by MeshRecord.key."""
+    with np.load(path) as data:
+        records = json.loads(str(data["records"]))
+        meshes = [MeshRecord(split, sequence, int(start), int(step), data[f"vertices_{i}"], data[f"faces_{i}"])
+                  for i, (split, sequence, start, step) in enumerate(records)]
+    return {mesh.key: mesh for mesh in meshes}

@@ -107,7 +107,7 @@ def tiny_cache(tiny_subject, tiny_experiment_dir):
     from autoavatar_jax.data.prepare import prepare_cache
 
     cache = tiny_experiment_dir / "cache-quick"
-    prepare_cache(tiny_subject, "90001", cache, preset="quick", show_progress=False)
+    prepare_cache(tiny_subject, "90001", cache, "quick", show_progress=False)
     return cache
 
 

@@ -16,6 +16,7 @@ import numpy as np
 import scipy.sparse
 import trimesh
 
+from autoavatar_jax import files
 from autoavatar_jax.body.model import BodyModel, make_body_model, shaped_template
 
 SUFFIXES = (".pkl", ".npz")
@@ -182,8 +183,7 @@ def save_body_model(model: BodyModel, path) -> None:
     kintree = np.stack(
         [np.asarray(model.parents, np.int64), np.arange(model.num_joints, dtype=np.int64)]
     )
-    np.savez(
-        path,
+    files.write_npz(path, dict(
         v_template=np.asarray(model.v_template),
         shapedirs=np.asarray(model.shapedirs),
         posedirs=np.asarray(model.posedirs),
@@ -191,7 +191,7 @@ def save_body_model(model: BodyModel, path) -> None:
         weights=np.asarray(model.lbs_weights),
         kintree_table=kintree,
         f=np.asarray(model.faces),
-    )
+    ))
 
 
 def bake_betas(model: BodyModel, betas) -> BodyModel:

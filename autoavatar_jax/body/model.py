@@ -218,3 +218,27 @@ def vertex_normals(vertices, faces):
     )
     summed = jnp.moveaxis(summed, 0, -2)
     return summed / jnp.maximum(jnp.linalg.norm(summed, axis=-1, keepdims=True), 1e-12)
+
+
+# lbs runs on fixed-size batches so that one compiled function serves every sequence length.
+POSE_CHUNK = 32
+
+
+@jax.jit
+def _posed_chunk(model: BodyModel, poses):
+    vertices = lbs(model, poses).vertices
+    return vertices, vertex_normals(vertices, model.faces)
+
+
+def pose_body(model: BodyModel, poses) -> tuple[np.ndarray, np.ndarray]:
+    """Posed body vertices (T,N,3) and area-weighted unit vertex normals (T,N,3), float32 numpy,
+    for poses (T,75): host-side posing of whole sequences, in fixed-size jitted chunks."""
+    poses = np.asarray(poses, np.float32)
+    vertices, normals = [], []
+    for start in range(0, len(poses), POSE_CHUNK):
+        chunk = poses[start : start + POSE_CHUNK]
+        padded = np.concatenate([chunk, np.repeat(chunk[-1:], POSE_CHUNK - len(chunk), axis=0)])
+        v, n = _posed_chunk(model, padded)
+        vertices.append(np.asarray(v)[: len(chunk)])
+        normals.append(np.asarray(n)[: len(chunk)])
+    return np.concatenate(vertices), np.concatenate(normals)

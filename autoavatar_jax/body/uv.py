@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from autoavatar_jax import files
+
 
 @dataclasses.dataclass(frozen=True)
 class UVLayout:
@@ -173,7 +175,7 @@ def save_obj_uv(path, vertices, faces, layout: UVLayout) -> None:
         f"f {a + 1}/{ta + 1} {b + 1}/{tb + 1} {c + 1}/{tc + 1}"
         for (a, b, c), (ta, tb, tc) in zip(np.asarray(faces), layout.faces_uv)
     ]
-    Path(path).write_text("\n".join(lines) + "\n")
+    files.write_text(path, "\n".join(lines) + "\n")
 
 
 def load_uv_layout(path, num_vertices=None, *, uv_range=None) -> UVLayout:
@@ -203,13 +205,8 @@ def load_uv_layout(path, num_vertices=None, *, uv_range=None) -> UVLayout:
 
 def save_uv_layout(path, layout: UVLayout) -> None:
     """Writes the layout as an npz of verts_uv (in [0,1]), faces_uv and v2uv."""
-    np.savez(
-        path,
-        verts_uv=layout.verts_uv,
-        faces_uv=layout.faces_uv,
-        v2uv=layout.v2uv,
-        uv_range=np.array("0,1"),
-    )
+    files.write_npz(path, dict(verts_uv=layout.verts_uv, faces_uv=layout.faces_uv, v2uv=layout.v2uv,
+                               uv_range=np.array("0,1")))
 
 
 @jax.tree_util.register_dataclass

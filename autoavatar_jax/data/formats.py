@@ -18,11 +18,9 @@ metres. Writers replace their file atomically (a temporary file in the same fold
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import re
-import uuid
 import zipfile
 from collections.abc import Iterable, Mapping
 from typing import NamedTuple
@@ -31,6 +29,8 @@ import h5py
 import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
+
+from autoavatar_jax import files
 
 DFAUST_SEQUENCES = (
     "chicken_wings", "hips", "jiggle_on_toes", "jumping_jacks", "knees", "light_hopping_loose",
@@ -69,22 +69,6 @@ def _gender(value, source: str) -> str:
     if gender is None:
         raise ValueError(f"{source}: gender must be 'male', 'female' or 'neutral', got {value!r}")
     return gender
-
-
-@contextlib.contextmanager
-def atomic_path(path):
-    """Yields a temporary path next to `path`; moves it onto `path` once the block succeeds."""
-    path = os.path.abspath(os.fspath(path))
-    directory = os.path.dirname(path)
-    os.makedirs(directory, exist_ok=True)
-    # A fresh name opened normally (not mkstemp) so the file gets the usual umask permissions.
-    tmp = os.path.join(directory, f".{os.path.basename(path)}.{uuid.uuid4().hex}.tmp")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def _last_axis(value, name: str, size: int, shape: str, at_least: bool = False) -> np.ndarray:
@@ -222,7 +206,7 @@ def write_amass_npz(path, poses156, trans, betas, gender, framerate=60.0, dmpls=
         raise ValueError(f"framerate must be positive, got {framerate}")
     for key, array in (("poses156", poses), ("trans", trans), ("betas", betas), ("dmpls", dmpls)):
         _check_finite(array, key, os.fspath(path))
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with files.atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(
             f,
             poses=poses,
@@ -284,7 +268,7 @@ def write_shape_npz(path, betas, gender) -> None:
     if betas.ndim != 1:
         raise ValueError(f"betas must have shape (B,), got {betas.shape}")
     _check_finite(betas, "betas", os.fspath(path))
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with files.atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, betas=betas, gender=np.array(_gender(gender, "gender")))
 
 
@@ -379,7 +363,7 @@ def write_scan(path, vertices, faces) -> None:
         raise ValueError(f"{path}: faces index vertices outside [0, {len(vertices)})")
     _check_finite(vertices, "vertices", path)
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-    with atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         mesh.export(tmp, file_type="ply", encoding="binary")
 
 
@@ -400,7 +384,7 @@ def write_registrations(path, registrations: Mapping[str, np.ndarray], faces) ->
                 f"{path}: registration '{key}' must have shape (N,3,T), got {array.shape}"
             )
         arrays[key] = array if array.dtype.kind == "f" else array.astype(np.float64)
-    with atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for key, array in arrays.items():
                 f.create_dataset(key, data=array)

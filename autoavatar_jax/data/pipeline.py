@@ -9,22 +9,13 @@ whose ground-truth heights are known, followed by R = `rollout` frames to predic
 r (0-based) predicts frame T + r from the T + 1 poses `poses[r : r + T + 1]` and the heights of
 frames r .. r + T - 1 (ground truth for r = 0, earlier predictions after that).
 
-Cache layout read by `load_device_cache` (written by `autoavatar_jax.data.prepare`):
-
-    CACHE/manifest.json      {"split": {"train": [[sequence, start, stop], ...], ...},
-                              "sequences": {sequence: {"frames": T, ...}}, ...}
-    CACHE/<sequence>/poses.npy    (T,75) float32   root translation + 24 axis-angles, y-up
-    CACHE/<sequence>/heights.npy  (T,N) float32    ground-truth signed heights of the vertices
-    CACHE/<sequence>/points.npy   (T,P,3) float32  points sampled on each frame's scan
-    CACHE/<sequence>/normals.npy  (T,P,3) float32  their unit normals
-
+`load_device_cache` reads the poses, heights, points and normals of a split of a `data.cache.Cache`.
 Split ranges are [start, stop) frame indices of one sequence.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
@@ -32,6 +23,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from autoavatar_jax.data.cache import Cache
 
 ARRAY_NAMES = ("poses", "heights", "points", "normals")
 # Expected array rank per cache file, with the layout used in error messages.
@@ -93,25 +86,6 @@ class PointCounts:
         for name in ("sigma", "margin"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PointCounts.{name} must be >= 0, got {getattr(self, name)!r}")
-
-
-# The paper's stages (REFERENCE "Training and losses") and a CPU-sized variant of each.
-PAPER_STAGE1 = PointCounts(surface=10000, perturbed=10000, uniform=2000)
-PAPER_STAGE2 = PointCounts(surface=1000, perturbed=1000, uniform=500)
-QUICK_STAGE1 = PointCounts(surface=2048, perturbed=2048, uniform=512)
-QUICK_STAGE2 = PointCounts(surface=512, perturbed=512, uniform=256)
-_PRESETS = {"paper": (PAPER_STAGE1, PAPER_STAGE2), "quick": (QUICK_STAGE1, QUICK_STAGE2)}
-
-
-def point_counts(preset: str, stage: int) -> PointCounts:
-    """The PointCounts of training `stage` (1: ground-truth history, 2: rollout) of `preset`
-    ('paper' or 'quick')."""
-    if preset not in _PRESETS or stage not in (1, 2):
-        raise ValueError(
-            f"no point counts for preset={preset!r}, stage={stage!r}; presets: "
-            f"{', '.join(_PRESETS)}, stages: 1, 2"
-        )
-    return _PRESETS[preset][stage - 1]
 
 
 class Window(NamedTuple):
@@ -234,33 +208,24 @@ def device_cache_from_arrays(
 
 
 def load_device_cache(
-    cache_dir, split: str = "train", history: int = 3, rollout: int = 1, device=None
+    cache: Cache | str | os.PathLike, split: str = "train", history: int = 3, rollout: int = 1, device=None
 ) -> DeviceCache:
     """The DeviceCache of one split ('train', 'interpolation', 'extrapolation') of a prepared
-    cache (layout in the module docstring); shapes as in DeviceCache.
+    cache (a `Cache` or its directory); shapes as in DeviceCache.
 
     Arrays are memory-mapped and only the split's ranges are read. Ranges shorter than
     L = history + rollout are left out; it is an error when the split is missing or empty, or
     when none of its ranges holds a window. `device`: a jax Device or Sharding.
     """
-    manifest_path = os.path.join(cache_dir, "manifest.json")
-    with open(manifest_path) as f:
-        manifest = json.load(f)
-    splits = manifest.get("split", {})
-    what = f"split '{split}' of {cache_dir}"
-    if split not in splits:
-        raise ValueError(f"{manifest_path} has no split '{split}'; splits: {', '.join(splits)}")
-    ranges = splits[split]
-    manifest_sequences = manifest.get("sequences", {})
+    cache = cache if isinstance(cache, Cache) else Cache(cache)
+    ranges = cache.split(split)
+    what = f"split '{split}' of {cache.path}"
     sequences = {}
     for name in dict.fromkeys(name for name, _, _ in ranges):
-        if name not in manifest_sequences:
-            raise ValueError(f"{what}: sequence '{name}' is not in {manifest_path}")
-        folder = os.path.join(cache_dir, name)
-        sequences[name] = {
-            key: np.load(os.path.join(folder, f"{key}.npy"), mmap_mode="r") for key in ARRAY_NAMES
-        }
-        _check_sequence(name, sequences[name], manifest_sequences[name].get("frames"))
+        if name not in cache.sequences:
+            raise ValueError(f"{what}: sequence '{name}' is not in the manifest")
+        sequences[name] = {key: cache.array(name, key) for key in ARRAY_NAMES}
+        _check_sequence(name, sequences[name], cache.sequences[name].get("frames"))
     return _build(sequences, ranges, history, rollout, device, what)
 
 

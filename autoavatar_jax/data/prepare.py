@@ -1,7 +1,7 @@
 """The one-off preprocessing cache: fitted poses, simplified scans, ground-truth heights, points.
 
 python -m autoavatar_jax.data.prepare --data-root DIR --subject ID --out CACHE
-    [--preset quick|paper] [--split-like 50002] [--force] [--quiet]
+    [--preset quick|paper] [--points N] [--split-like 50002] [--force] [--quiet]
 
 For every frame of every sequence of a subject (`formats.load_sequences`):
 
@@ -15,19 +15,7 @@ For every frame of every sequence of a subject (`formats.load_sequences`):
    model's own height encoder finds), h_min when it never does;
 4. `points` surface points are drawn area-weighted on the simplified scan, with face normals.
 
-Cache layout (plain .npy files, so they can be memory-mapped):
-
-    CACHE/settings.json            what the cache is for, written first (refuses a mismatch)
-    CACHE/manifest.json            written last: its existence means the cache is complete
-    CACHE/<sequence>/poses.npy            (T,75) float32
-    CACHE/<sequence>/heights.npy          (T,N) float32
-    CACHE/<sequence>/points.npy           (T,P,3) float32
-    CACHE/<sequence>/normals.npy          (T,P,3) float32
-    CACHE/<sequence>/scan_vertices.npy    (sumV,3) float32, frame t = [offsets[t], offsets[t+1])
-    CACHE/<sequence>/scan_vertex_offsets.npy  (T+1,) int64
-    CACHE/<sequence>/scan_faces.npy       (sumF,3) int32, indices local to each frame
-    CACHE/<sequence>/scan_face_offsets.npy    (T+1,) int64
-    CACHE/<sequence>/sequence.json        written after the arrays: the sequence is finished
+The cache layout is `data.cache`'s (its module docstring); `data.cache.Cache` reads it.
 
 While a sequence is in progress each finished frame is CACHE/<sequence>/frames/<t:06d>.npz, so
 an interrupted run resumes frame by frame. Every file is written to a temporary name in its
@@ -54,43 +42,47 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 import autoavatar_jax
-from autoavatar_jax.body.io import bake_betas, load_body_model
-from autoavatar_jax.body.model import BodyModel, lbs, vertex_normals
+from autoavatar_jax import files
+from autoavatar_jax.body.io import bake_betas, load_body_model, save_body_model
+from autoavatar_jax.body.model import BodyModel, pose_body
 from autoavatar_jax.data import formats
-from autoavatar_jax.data.formats import atomic_path
+from autoavatar_jax.body.uv import load_uv_layout, save_uv_layout
+from autoavatar_jax.configs import PRESETS, ExperimentConfig, get_config
+from autoavatar_jax.data.cache import (
+    ARRAY_NAMES,
+    BODY_MODEL,
+    FRAME_NUMBERS,
+    FRAMES_DIR,
+    MANIFEST,
+    SEQUENCE_MARKER,
+    SETTINGS,
+    UV_LAYOUT,
+    array_path,
+    body_digest,
+)
 
 
 @dataclasses.dataclass(frozen=True)
-class PrepareSettings:
-    """Preprocessing constants. Heights are searched on [h_min, h_max] along vertex normals
-    (REFERENCE: observer points); crop margin, outlier distance and decimation target follow
-    the reference preprocessing; `points` is the size of each frame's surface-point pool."""
+class ScanSettings:
+    """What one frame's preprocessing reads: the configuration's data section
+    (`configs.DataConfig`) and the model's height range, searched along vertex normals."""
 
-    h_min: float = -0.02
-    h_max: float = 0.08
-    crop_margin_m: float = 0.1
-    outlier_distance_m: float = 0.1
-    decimation_vertices: int = 10000
-    points: int = 4096
+    h_min: float
+    h_max: float
+    crop_margin_m: float
+    outlier_distance_m: float
+    decimation_vertices: int
+    points: int
+
+    @classmethod
+    def of(cls, config: ExperimentConfig) -> ScanSettings:
+        data = config.data
+        return cls(config.model.h_min, config.model.h_max, data.crop_margin_m, data.outlier_distance_m,
+                   data.decimation_vertices, data.points)
 
 
-# Stage 1 of training draws 10000 surface points per step (REFERENCE: Training); a pool of
-# 20000 lets those draws differ between steps. The quick pool suits small runs and tests.
-PRESETS = {"quick": PrepareSettings(points=4096), "paper": PrepareSettings(points=20000)}
-
-ARRAY_NAMES = (
-    "poses", "heights", "points", "normals",
-    "scan_vertices", "scan_vertex_offsets", "scan_faces", "scan_face_offsets",
-)  # fmt: skip
-MANIFEST = "manifest.json"
-SETTINGS = "settings.json"
-SEQUENCE_MARKER = "sequence.json"
-FRAMES_DIR = "frames"
-FRAME_NUMBERS = "frame_numbers.json"
 # The betas AMASS stores per subject.
 AMASS_BETAS = 16
-# lbs runs on fixed-size batches so that one compiled function serves every sequence length.
-POSE_CHUNK = 32
 _TEMP = re.compile(r"^\..+\.tmp$")
 
 
@@ -130,29 +122,7 @@ def load_subject_body(data_root, subject) -> SubjectBody:
     baked = count if np.any(betas[:count] != 0) else 0
     if baked:
         model = bake_betas(model, betas[:baked])
-    digest = hashlib.sha256(np.asarray(model.v_template, np.float32).tobytes())
-    digest.update(np.asarray(model.faces, np.int32).tobytes())
-    return SubjectBody(model, os.path.abspath(path), gender, baked, digest.hexdigest())
-
-
-@jax.jit
-def _posed_chunk(model: BodyModel, poses):
-    vertices = lbs(model, poses).vertices
-    return vertices, vertex_normals(vertices, model.faces)
-
-
-def pose_body(model: BodyModel, poses) -> tuple[np.ndarray, np.ndarray]:
-    """Posed body vertices (T,N,3) and area-weighted unit vertex normals (T,N,3), float32, for
-    poses (T,75)."""
-    poses = np.asarray(poses, np.float32)
-    vertices, normals = [], []
-    for start in range(0, len(poses), POSE_CHUNK):
-        chunk = poses[start : start + POSE_CHUNK]
-        padded = np.concatenate([chunk, np.repeat(chunk[-1:], POSE_CHUNK - len(chunk), axis=0)])
-        v, n = _posed_chunk(model, padded)
-        vertices.append(np.asarray(v)[: len(chunk)])
-        normals.append(np.asarray(n)[: len(chunk)])
-    return np.concatenate(vertices), np.concatenate(normals)
+    return SubjectBody(model, os.path.abspath(path), gender, baked, body_digest(model))
 
 
 def sequence_poses(data_root, sequence: formats.Sequence, root_joint) -> np.ndarray:
@@ -195,7 +165,7 @@ def _orient_outward(vertices, faces, body_normals, nearest_body) -> np.ndarray:
 
 
 def simplify_scan(
-    vertices, faces, body_vertices, body_normals, settings: PrepareSettings
+    vertices, faces, body_vertices, body_normals, settings: ScanSettings
 ) -> tuple[np.ndarray, np.ndarray]:
     """The evaluation scan: crop, decimate, drop fragments, orient outward.
 
@@ -268,7 +238,7 @@ def surface_points(vertices, faces, count: int, seed: int) -> tuple[np.ndarray, 
 
 
 def prepare_frame(
-    scan_vertices, scan_faces, body_vertices, body_normals, settings: PrepareSettings, seed: int
+    scan_vertices, scan_faces, body_vertices, body_normals, settings: ScanSettings, seed: int
 ) -> dict[str, np.ndarray]:
     """Everything the cache keeps for one frame.
 
@@ -323,23 +293,12 @@ def _prepare_scan(data_root, sequence, t, body_vertices, body_normals, settings)
 
 
 def _write_json(path, record) -> None:
-    with atomic_path(path) as tmp, open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
+    files.write_json(path, record, indent=1)
 
 
 def _read_json(path):
     with open(path) as f:
         return json.load(f)
-
-
-def _write_npy(path, array) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.save(f, array)
-
-
-def _write_npz(path, arrays) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez(f, **arrays)
 
 
 def _remove_temporaries(folder) -> None:
@@ -350,16 +309,11 @@ def _remove_temporaries(folder) -> None:
                 os.remove(os.path.join(folder, name))
 
 
-def _array_path(cache, name, array) -> str:
-    return os.path.join(os.fspath(cache), name, f"{array}.npy")
-
-
-def _identity(subject, data_root, preset, body: SubjectBody) -> dict:
+def _identity(subject, data_root, settings: ScanSettings, body: SubjectBody) -> dict:
     return {
         "subject": subject,
         "data_root": data_root,
-        "preset": preset,
-        "settings": dataclasses.asdict(PRESETS[preset]),
+        "settings": dataclasses.asdict(settings),
         "body_model": body.describe(),
     }
 
@@ -367,7 +321,7 @@ def _identity(subject, data_root, preset, body: SubjectBody) -> dict:
 def _difference(recorded: dict, identity: dict) -> str | None:
     """The first setting in which a cache's record differs from this run, as 'name: old vs
     new', or None. The body model counts by its content hash, not its path."""
-    pairs = [(key, recorded.get(key), identity[key]) for key in ("subject", "data_root", "preset")]
+    pairs = [(key, recorded.get(key), identity[key]) for key in ("subject", "data_root")]
     old_settings = recorded.get("settings") or {}
     pairs += [(f"settings.{k}", old_settings.get(k), v) for k, v in identity["settings"].items()]
     old_body = (recorded.get("body_model") or {}).get("sha256")
@@ -454,7 +408,7 @@ def _finished_stats(cache, sequence, record, num_vertices) -> dict | None:
         return None
     shapes = _expected_shapes(sequence.num_frames, num_vertices, record["settings"]["points"])
     for array in ARRAY_NAMES:
-        path = _array_path(cache, sequence.name, array)
+        path = array_path(cache, sequence.name, array)
         if not os.path.isfile(path):
             return None
         if array in shapes and np.load(path, mmap_mode="r").shape != shapes[array]:
@@ -510,11 +464,11 @@ def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, set
             arrays = _prepare_scan(
                 data_root, sequence, t, body_vertices[t], body_normals[t], settings
             )
-            _write_npz(path, arrays)
+            files.write_npz(path, arrays)
             bar.update(1)
     arrays = _assemble(frames_dir, sequence.num_frames, poses)
     for name in ARRAY_NAMES:
-        _write_npy(_array_path(cache, sequence.name, name), arrays[name])
+        files.write_npy(array_path(cache, sequence.name, name), arrays[name])
     stats = _stats(arrays, settings.h_min)
     _write_json(os.path.join(folder, SEQUENCE_MARKER), {**record, "stats": stats})
     shutil.rmtree(frames_dir)
@@ -573,22 +527,31 @@ def _versions() -> dict:
     }
 
 
+def _copy_body(data_root, out, body: SubjectBody) -> None:
+    """The body model and UV layout into the cache, so that it is all its readers need."""
+    if not os.path.isfile(os.path.join(out, BODY_MODEL)):
+        save_body_model(body.model, os.path.join(out, BODY_MODEL))
+    if not os.path.isfile(os.path.join(out, UV_LAYOUT)):
+        uv_path = formats.body_model_paths(data_root, body.gender).uv_template
+        save_uv_layout(os.path.join(out, UV_LAYOUT), load_uv_layout(uv_path, body.model.num_vertices))
+
+
 def prepare_cache(
-    data_root, subject, out, preset: str = "quick", split_like=None, show_progress: bool = True,
-    force: bool = False,
+    data_root, subject, out, config: ExperimentConfig | str = "quick", split_like=None,
+    show_progress: bool = True, force: bool = False,
 ) -> dict:  # fmt: skip
     """Builds (or completes) the preprocessing cache of one subject; returns its manifest.
 
     data_root: a DFaust + AMASS root (see `formats`); subject e.g. '50002'; out: the cache
-    folder; preset 'quick' (4096 surface points per frame) or 'paper' (20000); split_like: a
+    folder; config: an ExperimentConfig or a preset name (`configs.get_config`), whose data
+    section and height range (model.h_min, model.h_max) it is prepared with; split_like: a
     subject whose paper split to use (see `formats.paper_split`); force: delete a cache made
     with other settings instead of refusing it. Per sequence the cache holds poses (T,75),
-    heights (T,N), points and normals (T,P,3) and the simplified scans (see the module
-    docstring). Finished frames and sequences are kept, so a re-run resumes; the manifest is
-    written last.
+    heights (T,N), points and normals (T,P,3) and the simplified scans (layout in
+    `data.cache`). Finished frames and sequences are kept, so a re-run resumes; the manifest
+    is written last.
     """
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset '{preset}'; presets: {', '.join(PRESETS)}")
+    config = get_config(config) if isinstance(config, str) else config
     data_root = os.path.abspath(os.fspath(data_root))
     out = os.path.abspath(os.fspath(out))
     subject = str(subject)
@@ -598,9 +561,10 @@ def prepare_cache(
         raise ValueError(f"subject {subject} has no sequences in {data_root}")
     split = formats.paper_split(subject, sequences, split_like)
     body = load_subject_body(data_root, subject)
-    settings = PRESETS[preset]
-    identity = _identity(subject, data_root, preset, body)
+    settings = ScanSettings.of(config)
+    identity = _identity(subject, data_root, settings, body)
     _claim(out, identity, force)
+    _copy_body(data_root, out, body)
 
     records = {s.name: _sequence_record(s, identity) for s in sequences}
     stats = {
@@ -649,44 +613,6 @@ def prepare_cache(
     return manifest
 
 
-# --- reading ---------------------------------------------------------------------------------
-
-
-def load_manifest(cache) -> dict:
-    """The manifest of a complete cache; FileNotFoundError when the cache is absent or
-    unfinished."""
-    path = os.path.join(os.fspath(cache), MANIFEST)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(
-            f"{path} not found: {os.fspath(cache)} is not a finished preprocessing cache; run "
-            "python -m autoavatar_jax.data.prepare (it resumes an interrupted run)"
-        )
-    return _read_json(path)
-
-
-def load_sequence_arrays(cache, name, mmap: bool = True) -> dict[str, np.ndarray]:
-    """One sequence's arrays: poses (T,75), heights (T,N), points (T,P,3), normals (T,P,3),
-    scan_vertices (sumV,3), scan_vertex_offsets (T+1,), scan_faces (sumF,3) (local to each
-    frame), scan_face_offsets (T+1,). Memory-mapped read-only when mmap, else loaded."""
-    sequences = load_manifest(cache)["sequences"]
-    if name not in sequences:
-        raise KeyError(f"no sequence '{name}' in {os.fspath(cache)}; it has {', '.join(sequences)}")
-    mode = "r" if mmap else None
-    return {a: np.load(_array_path(cache, name, a), mmap_mode=mode) for a in ARRAY_NAMES}
-
-
-def simplified_scan(cache, name, t: int) -> tuple[np.ndarray, np.ndarray]:
-    """The simplified scan of frame t of a sequence: vertices (V,3) float32, faces (F,3)
-    int32."""
-    arrays = load_sequence_arrays(cache, name)
-    num_frames = len(arrays["scan_vertex_offsets"]) - 1
-    if not 0 <= t < num_frames:
-        raise IndexError(f"frame {t} out of range for '{name}' with {num_frames} frames")
-    v0, v1 = arrays["scan_vertex_offsets"][t : t + 2]
-    f0, f1 = arrays["scan_face_offsets"][t : t + 2]
-    return np.array(arrays["scan_vertices"][v0:v1]), np.array(arrays["scan_faces"][f0:f1])
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m autoavatar_jax.data.prepare",
@@ -697,6 +623,7 @@ def main(argv=None) -> int:
     parser.add_argument("--subject", required=True, help="subject id, e.g. 50002")
     parser.add_argument("--out", required=True, help="cache folder to create or complete")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    parser.add_argument("--points", type=int, default=None, help="surface points kept per frame (data.points)")
     parser.add_argument("--split-like", default=None, help="use this subject's paper split")
     parser.add_argument("--force", action="store_true", help="delete a mismatched cache first")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -704,7 +631,8 @@ def main(argv=None) -> int:
     started = time.perf_counter()
     try:
         manifest = prepare_cache(
-            args.data_root, args.subject, args.out, preset=args.preset, split_like=args.split_like,
+            args.data_root, args.subject, args.out, get_config(args.preset, data=dict(points=args.points)),
+            split_like=args.split_like,
             show_progress=not args.quiet, force=args.force,
         )  # fmt: skip
     except (ValueError, FileNotFoundError) as error:

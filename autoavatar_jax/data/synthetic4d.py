@@ -33,6 +33,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from autoavatar_jax import files
 from autoavatar_jax.body.io import save_body_model
 from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel
 from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
@@ -157,7 +158,7 @@ def fitted_poses(rng, poses, settings: ScanSettings, parents=SMPL_PARENTS) -> np
 
 
 def _write_npz_atomic(path: Path, **arrays) -> None:
-    with formats.atomic_path(path) as temporary, open(temporary, "wb") as f:
+    with files.atomic_path(path) as temporary, open(temporary, "wb") as f:
         np.savez(f, **arrays)
 
 
@@ -242,7 +243,7 @@ def generate_subject(
         for name in todo:
             bar.set_postfix_str(name)
             generate_sequence(out, name, model, topology, seed, frames, settings, bar)
-            (truth_dir / f"{name}.json").write_text(json.dumps(settings_record))
+            files.write_json(truth_dir / f"{name}.json", settings_record, indent=None)
 
     for name in UNSEEN_MOTIONS:
         poses = motion(name, min(frames, DEFAULT_LENGTHS[name]) if frames else None)
@@ -257,7 +258,7 @@ def generate_subject(
     formats.write_registrations(formats.registrations_path(out, GENDER), registrations, np.asarray(model.faces))
     summary = {"subject": SUBJECT, "gender": GENDER, **settings_record, "sequences": stats,
                "seconds": round(time.perf_counter() - started, 2)}
-    (truth_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    files.write_json(truth_dir / "summary.json", summary)
     return summary
 
 

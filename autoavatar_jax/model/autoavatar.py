@@ -15,6 +15,7 @@ never inside the parameters.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
@@ -144,11 +145,14 @@ def prior_bias(context: BodyContext, config: ModelConfig):
     pose = jnp.zeros((75,), jnp.float32)
     exact = dataclasses.replace(config, height_max_steps=16, height_atol=1e-7)
 
+    def decode(features, distance, cosine):
+        return body_distance(distance, cosine, config.prior_width, features[..., 0])
+
     @jax.jit
     def measure(context, offset):
-        features = jnp.full((context.body.num_vertices, 1), offset, jnp.float32)
-        decode = lambda f, distance, cosine: body_distance(distance, cosine, config.prior_width, f[..., 0])  # noqa: E731
-        heights = encode_heights(context, frame_sdf(decode, context, features, pose, exact), pose, exact)
+        frame = posed_frame(context, pose, jnp.full((context.body.num_vertices, 1), offset, jnp.float32))
+        sdf = functools.partial(frame_sdf, decode, frame, neighbours=config.neighbours)
+        heights = encode_heights(sdf, frame.vertices, frame.normals, exact)
         return jnp.where(heights > config.h_min, heights - offset, 0.0)
 
     return jnp.stack([measure(context, 0.0), measure(context, PRIOR_CALIBRATION_HEIGHT)])
@@ -226,49 +230,57 @@ class AutoAvatar(nn.Module):
 
     def __call__(self, context: BodyContext, heights, poses, queries):
         """Initialisation entry: the SDF (P,) of the next frame at world queries (P,3)."""
-        features = self.encode(context, heights, poses)
-        return frame_sdf(lambda *a: self.decode(*a), context, features, poses[-1], self.config)(queries)
+        frame = posed_frame(context, poses[-1], self.encode(context, heights, poses))
+        return frame_sdf(self.decode, frame, queries, self.config.neighbours)
 
 
-def posed_observers(context: BodyContext, pose):
-    """The observers of a posed frame in its root frame: positions (M,3), normals (M,3); and
-    all posed vertices (N,3) with normals (N,3) in the world, for the height encoding."""
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """One frame as the decoder reads it, computed once and decoded at any number of points:
+    the observers' features (M,C) (`AutoAvatar.encode` gathered at the observers), their
+    positions (M,3) and unit normals (M,3) in the posed root frame, the pose's world joint
+    frames (J,4,4), and the posed body's vertices (N,3) and unit normals (N,3) in the world,
+    along which the frame's surface is re-encoded as heights. Any leading axes (steps, starts)
+    are the caller's; `frame_sdf` reads one frame."""
+
+    features: jax.Array
+    observers: jax.Array
+    observer_normals: jax.Array
+    joint_frames: jax.Array
+    vertices: jax.Array
+    normals: jax.Array
+
+
+def posed_frame(context: BodyContext, pose, features) -> Frame:
+    """The Frame of per-vertex features (N,C) on the body posed by pose (75,)."""
     posed = lbs(context.body, pose)
     normals = vertex_normals(posed.vertices, context.body.faces)
-    observers = F.to_root_frame(posed.vertices[context.observers], posed.joint_frames)
-    observer_normals = F.rotate_to_root_frame(normals[context.observers], posed.joint_frames)
-    return observers, observer_normals, posed, normals
+    return Frame(
+        features=features[context.observers],
+        observers=F.to_root_frame(posed.vertices[context.observers], posed.joint_frames),
+        observer_normals=F.rotate_to_root_frame(normals[context.observers], posed.joint_frames),
+        joint_frames=posed.joint_frames,
+        vertices=posed.vertices,
+        normals=normals,
+    )
 
 
-def frame_sdf(decode, context: BodyContext, features, pose, config: ModelConfig):
-    """The SDF of one frame as a function of world points (P,3) -> (P,).
-
-    decode(neighbour_features, distance, cosine) -> (P,); features (N,C) from `encode`;
-    pose (75,) the frame's pose, which places the observers.
-    """
-    observers, observer_normals, posed, _ = posed_observers(context, pose)
-    observer_features = features[context.observers]
-
-    def sdf(points):
-        local = F.to_root_frame(points, posed.joint_frames)
-        indices = knn(local, observers, config.neighbours)
-        distance, cosine = neighbour_geometry(local, observers, observer_normals, indices)
-        return decode(observer_features[indices], distance, cosine)
-
-    return sdf
+def frame_sdf(decode, frame: Frame, points, neighbours: int):
+    """The SDF (P,) of a frame at world points (P,3): the k nearest observers of each point in
+    the root frame, their features, distances and cosines, through
+    decode(neighbour_features (P,k,C), distance (P,k), cosine (P,k)) -> (P,)."""
+    local = F.to_root_frame(points, frame.joint_frames)
+    indices = knn(local, frame.observers, neighbours)
+    distance, cosine = neighbour_geometry(local, frame.observers, frame.observer_normals, indices)
+    return decode(frame.features[indices], distance, cosine)
 
 
-def decoder_of(net: AutoAvatar, params):
-    """net's decode bound to params: (neighbour_features, distance, cosine) -> SDF, the
-    `decode` argument of `frame_sdf`."""
-    return lambda *a: net.apply(params, *a, method=AutoAvatar.decode)
-
-
-def encode_heights(context: BodyContext, sdf, pose, config: ModelConfig):
-    """The signed heights (N,) of a predicted surface sdf ((P,3) -> (P,)) along the normals of
-    the body posed by pose (75,): what the next autoregressive step reads."""
-    _, _, posed, normals = posed_observers(context, pose)
-    return signed_heights(sdf, posed.vertices, normals, config.h_min, config.h_max,
+def encode_heights(sdf, vertices, normals, config: ModelConfig):
+    """The signed heights (N,) of the surface of sdf ((P,3) -> (P,)) along the lines
+    vertices (N,3) + h normals (N,3), h in [h_min, h_max]: what the next autoregressive step
+    reads (Sec. 3.2 of the paper)."""
+    return signed_heights(sdf, vertices, normals, config.h_min, config.h_max,
                           max_steps=config.height_max_steps, atol=config.height_atol, rtol=0.0)
 
 
@@ -282,6 +294,6 @@ def body_distance(distance, cosine, width: float, offsets=0.0):
 
 
 def freeze_extremities(features, reference, mask):
-    """Holds head, hands and feet at a reference frame's features: features, reference (N,C),
-    mask (N,) in [0,1] (1 = frozen)."""
+    """Holds head, hands and feet at a reference frame's features: features, reference (P,C)
+    of the same P vertices or observers, mask (P,) in [0,1] (1 = frozen)."""
     return mask[:, None] * reference + (1.0 - mask[:, None]) * features

@@ -40,17 +40,17 @@ is exactly ``h_min`` with a zero, finite gradient.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, PyTree, Scalar
 
 __all__ = ["IllinoisRegulaFalsi", "bracket_first_crossing", "signed_heights"]
 
-SdfFn = Callable[[Float[Array, "P 3"]], Float[Array, " P"]]
+# points (P,3) -> SDF values (P,), negative inside.
+SdfFn = Callable[[jax.Array], jax.Array]
 
 
 def _default_tols(dtype) -> tuple[float, float]:
@@ -61,12 +61,12 @@ def _default_tols(dtype) -> tuple[float, float]:
 
 
 class _IllinoisState(eqx.Module):
-    lower: Scalar  # last evaluated point with g < 0 (g = f oriented so that g(lower) < 0)
-    upper: Scalar  # last evaluated point with g >= 0
-    g_lower: Scalar  # g(lower), possibly halved by the Illinois rule
-    g_upper: Scalar  # g(upper), possibly halved by the Illinois rule
-    side: Array  # int32: -1 if the last step replaced `lower`, +1 if `upper`, 0 before any
-    flip: Bool[Array, ""]  # True when fn(lower) > 0, i.e. g = -fn
+    lower: jax.Array  # last evaluated point with g < 0 (g = f oriented so that g(lower) < 0)
+    upper: jax.Array  # last evaluated point with g >= 0
+    g_lower: jax.Array  # g(lower), possibly halved by the Illinois rule
+    g_upper: jax.Array  # g(upper), possibly halved by the Illinois rule
+    side: jax.Array  # int32: -1 if the last step replaced `lower`, +1 if `upper`, 0 before any
+    flip: jax.Array  # True when fn(lower) > 0, i.e. g = -fn
 
 
 class IllinoisRegulaFalsi(optx.AbstractRootFinder):
@@ -94,7 +94,7 @@ class IllinoisRegulaFalsi(optx.AbstractRootFinder):
 
     rtol: float
     atol: float
-    norm: ClassVar[Callable[[PyTree], Scalar]] = jnp.abs
+    norm: ClassVar[Callable[[Any], jax.Array]] = jnp.abs
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _IllinoisState:
         del aux_struct, tags
@@ -169,8 +169,8 @@ class IllinoisRegulaFalsi(optx.AbstractRootFinder):
 
 def bracket_first_crossing(
     sdf_fn: SdfFn,
-    vertices: Float[Array, "N 3"],
-    normals: Float[Array, "N 3"],
+    vertices: jax.Array,
+    normals: jax.Array,
     h_min: float = -0.02,
     h_max: float = 0.08,
     num_samples: int = 5,
@@ -202,8 +202,8 @@ def bracket_first_crossing(
 
 def signed_heights(
     sdf_fn: SdfFn,
-    vertices: Float[Array, "N 3"],
-    normals: Float[Array, "N 3"],
+    vertices: jax.Array,
+    normals: jax.Array,
     h_min: float = -0.02,
     h_max: float = 0.08,
     num_samples: int = 5,
@@ -211,7 +211,7 @@ def signed_heights(
     rtol: float | None = None,
     atol: float | None = None,
     return_mask: bool = False,
-) -> Float[Array, " N"] | tuple[Float[Array, " N"], Bool[Array, " N"]]:
+) -> jax.Array | tuple[jax.Array, jax.Array]:
     """Signed heights ``(N,)`` of the zero level set of ``sdf_fn`` along the vertex normals.
 
     Args:

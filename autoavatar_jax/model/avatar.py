@@ -1,0 +1,147 @@
+"""A trained avatar and its one rollout.
+
+`Avatar` (a pytree: the parameters and the body context; its `ModelConfig` static) is what
+training produces and what evaluation and animation drive. Its methods are the three things
+everything above the network needs: the `Frame` of a prediction (the UNet once), the SDF of a
+frame at any points (the decoder only), and one autoregressive step (predict, re-encode, shift
+the history; Sec. 3.2 of the paper). `rollout` scans steps over a pose sequence; training
+stage 2, evaluation (`jax.vmap` over starts) and animation all call it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from autoavatar_jax.body.model import lbs, vertex_normals
+from autoavatar_jax.model.autoavatar import (
+    AutoAvatar,
+    BodyContext,
+    Frame,
+    ModelConfig,
+    encode_heights,
+    frame_sdf,
+    freeze_extremities,
+    posed_frame,
+)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Avatar:
+    """params, the `AutoAvatar` variables; context, the body's constants; config static."""
+
+    params: dict
+    context: BodyContext
+    config: ModelConfig = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def net(self) -> AutoAvatar:
+        return AutoAvatar(self.config)
+
+    def features(self, heights, poses):
+        """Per-vertex features (N,C') of the frame predicted from heights (T,N) and poses
+        (config.pose_frames,75), the last being the predicted frame's (`AutoAvatar.encode`)."""
+        return self.net.apply(self.params, self.context, heights, poses, method=AutoAvatar.encode)
+
+    def frame(self, heights, poses, reference=None, hold=True) -> Frame:
+        """The Frame predicted from heights (T,N) and poses (config.pose_frames,75); with
+        reference (M,C'), an earlier frame's observer features, head, hands and feet keep
+        those where hold (a bool, traced or not) is true: the paper's inference setting."""
+        frame = posed_frame(self.context, poses[-1], self.features(heights, poses))
+        if reference is None:
+            return frame
+        mask = self.context.extremity[self.context.observers]
+        held = freeze_extremities(frame.features, reference, mask)
+        return dataclasses.replace(frame, features=jnp.where(hold, held, frame.features))
+
+    def sdf(self, frame: Frame, points):
+        """The SDF (P,) of a frame at world points (P,3); the decoder only."""
+        decode = lambda *a: self.net.apply(self.params, *a, method=AutoAvatar.decode)  # noqa: E731
+        return frame_sdf(decode, frame, points, self.config.neighbours)
+
+    def encode(self, frame: Frame):
+        """The frame's surface as signed heights (N,) along its own posed body's normals."""
+        return encode_heights(lambda points: self.sdf(frame, points), frame.vertices, frame.normals, self.config)
+
+    def heights_of(self, sdf, pose):
+        """Any surface sdf ((P,3) -> (P,)) as this avatar's signed heights (N,) along its body
+        posed by pose (75,): how another model's prediction becomes this one's history."""
+        vertices = lbs(self.context.body, pose).vertices
+        return encode_heights(sdf, vertices, vertex_normals(vertices, self.context.body.faces), self.config)
+
+    def step(self, heights, poses, reference=None, hold=True):
+        """One autoregressive step: (the predicted Frame, the next history (T,N)), which drops
+        the oldest heights and appends the prediction re-encoded; reference and hold as for
+        `frame`. Methods that read no heights pass the history on unchanged."""
+        frame = self.frame(heights, poses, reference, hold)
+        if not self.config.uses_heights:
+            return frame, heights
+        return frame, shift_history(heights, self.encode(frame))
+
+
+def shift_history(heights, latest):
+    """heights (T,N) without its oldest frame, latest (N,) appended."""
+    return jnp.concatenate([heights[1:], latest[None]], axis=0)
+
+
+def init_avatar(key, config: ModelConfig, context: BodyContext) -> Avatar:
+    """An untrained Avatar, parameters initialised from key."""
+    heights = jnp.zeros((config.history, context.body.num_vertices))
+    poses = jnp.zeros((config.pose_frames, 75))
+    params = AutoAvatar(config).init(key, context, heights, poses, jnp.zeros((8, 3)))
+    return Avatar(params, context, config)
+
+
+class Rollout(NamedTuple):
+    """K steps of one rollout: heights (K,N), each step's prediction re-encoded (zeros for
+    methods that read no heights); frames, a Frame whose leaves lead with K (None when not
+    kept); observed, what the `observe` callback returned per step, stacked (or None)."""
+
+    heights: jax.Array
+    frames: Frame | None
+    observed: object
+
+
+def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, observe=None,
+            keep_frames: bool = True, checkpoint: bool = False) -> Rollout:
+    """Autoregressive predictions of the K frames after a history: a `lax.scan` of
+    `Avatar.step`. `jax.vmap` it over starts.
+
+    poses (F-1+K,75): the F-1 poses before the first predicted frame (F = config.pose_frames),
+    then the K predicted frames'; history (T,N) the heights of the T frames before the first
+    predicted one. hold_extremities keeps head, hands and feet at the first predicted frame's
+    features. observe(frame, r) -> pytree, called on every step's frame inside the scan (a
+    training loss); checkpoint rematerialises each step in the backward pass, so
+    differentiating the rollout (through each re-encoding's root find) keeps one step's memory.
+    """
+    frames = avatar.config.pose_frames
+    steps = poses.shape[0] - frames + 1
+    if steps < 1:
+        raise ValueError(f"rollout poses must hold the {frames - 1} poses before the first predicted frame and at "
+                         f"least one predicted frame: got {poses.shape[0]} poses")
+    channels = jax.eval_shape(avatar.features, history, poses[:frames]).shape[-1]
+    reference = jnp.zeros((avatar.context.observers.shape[0], channels), history.dtype)
+
+    def step(carry, r):
+        heights, reference = carry
+        window = jax.lax.dynamic_slice_in_dim(poses, r, frames)
+        if hold_extremities:
+            # The first step holds nothing and becomes the reference of the later ones.
+            frame, next_heights = avatar.step(heights, window, reference, hold=r > 0)
+            reference = jnp.where(r == 0, frame.features, reference)
+        else:
+            frame, next_heights = avatar.step(heights, window)
+        outputs = (heights_out(next_heights), frame if keep_frames else None,
+                   None if observe is None else observe(frame, r))
+        return (next_heights, reference), outputs
+
+    def heights_out(next_heights):
+        return next_heights[-1] if avatar.config.uses_heights else jnp.zeros_like(next_heights[-1])
+
+    body = jax.checkpoint(step) if checkpoint else step
+    _, (heights, kept, observed) = jax.lax.scan(body, (history, reference), jnp.arange(steps))
+    return Rollout(heights, kept, observed)

@@ -1,0 +1,272 @@
+"""A training run on disk, and the state its checkpoints hold.
+
+    RUN/config.json      {"config": the whole ExperimentConfig, "cache": the cache it trained
+                         on, "body_sha256": that cache's body}
+    RUN/metrics.jsonl    one JSON object per logged step
+    RUN/events.*         TensorBoard event files of the same values (when enabled)
+    RUN/checkpoints/     orbax checkpoints of the TrainState, leaves keyed by their names
+
+`RunDir` is the one reader and writer of that layout; `load_run` turns a finished run into an
+`Avatar`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import optax
+import orbax.checkpoint as ocp
+
+from autoavatar_jax import files
+from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, record_differences
+from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.model.autoavatar import AutoAvatar, BodyContext, ModelConfig
+from autoavatar_jax.model.avatar import Avatar
+
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+CHECKPOINTS = "checkpoints"
+# Fields that a resumed run may change: a finished run can be trained for longer.
+EXTENDABLE = ("stage1_steps", "stage2_steps")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TrainState:
+    """params and opt_state pytrees; step, nonfinite (skipped updates) int32 scalars; key the
+    raw uint32 (2,) data of the random stream (raw so checkpoints hold plain arrays)."""
+
+    params: dict
+    opt_state: optax.OptState
+    step: jax.Array
+    key: jax.Array
+    nonfinite: jax.Array
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """Adam at the stage 1 rate, dropping to the stage 2 rate when fine-tuning starts."""
+    schedule = optax.piecewise_constant_schedule(
+        config.learning_rate, {config.stage1_steps: config.finetune_learning_rate / config.learning_rate}
+    )
+    return optax.adam(schedule)
+
+
+def _init_params(key, context: BodyContext, config: ModelConfig):
+    heights = jnp.zeros((config.history, context.body.num_vertices))
+    poses = jnp.zeros((config.pose_frames, 75))
+    return AutoAvatar(config).init(key, context, heights, poses, jnp.zeros((8, 3)))
+
+
+# jit keys its executables on the static config: one compilation per model configuration.
+init_params = jax.jit(_init_params, static_argnums=2)
+
+
+def init_state(config: ExperimentConfig, context: BodyContext) -> TrainState:
+    """Fresh parameters (seeded by config.train.seed) and optimiser state."""
+    init_key, stream = jax.random.split(jax.random.key(config.train.seed))
+    params = init_params(init_key, context, config.model)
+    return TrainState(
+        params=params,
+        opt_state=make_optimizer(config.train).init(params),
+        step=jnp.zeros((), jnp.int32),
+        key=jax.random.key_data(stream),
+        nonfinite=jnp.zeros((), jnp.int32),
+    )
+
+
+def leaf_name(path) -> str:
+    """A pytree path as a checkpoint key, e.g. 'params.params.unet.Conv_0.kernel'."""
+    parts = []
+    for entry in path:
+        for attribute in ("key", "name", "idx"):
+            if hasattr(entry, attribute):
+                parts.append(str(getattr(entry, attribute)))
+                break
+    return ".".join(parts)
+
+
+def named_leaves(tree) -> dict:
+    return {leaf_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+class Checkpoints:
+    """Orbax checkpoints of a TrainState under RUN/checkpoints, leaves keyed by name (atomic:
+    orbax finalises a step by renaming its temporary directory). A checkpoint whose keys or
+    shapes differ from the state restored into is refused, naming the key."""
+
+    def __init__(self, run_dir: Path, keep: int = 2):
+        self.directory = (Path(run_dir) / CHECKPOINTS).absolute()
+        self.manager = ocp.CheckpointManager(self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep),
+                                             item_handlers=ocp.StandardCheckpointHandler())
+
+    def __enter__(self) -> Checkpoints:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, state: TrainState) -> None:
+        if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(state.params)):
+            raise FloatingPointError("refusing to checkpoint non-finite parameters")
+        self.manager.save(int(state.step), args=ocp.args.StandardSave(named_leaves(state)))
+        self.manager.wait_until_finished()
+
+    def restore(self, like: TrainState) -> TrainState:
+        """The latest checkpoint, restored into the structure (and shapes) of `like`."""
+        step = self.manager.latest_step()
+        expected = {k: ocp.utils.to_shape_dtype_struct(v) for k, v in named_leaves(like).items()}
+        saved = self.manager.item_metadata(step)
+        where = f"{self.directory / str(step)}"
+        missing, unexpected = sorted(set(expected) - set(saved)), sorted(set(saved) - set(expected))
+        if missing or unexpected:
+            raise ValueError(f"{where} does not match the configuration's model: "
+                             + "; ".join([f"key {k} missing" for k in missing[:3]]
+                                         + [f"unexpected key {k}" for k in unexpected[:3]]))
+        for key, value in expected.items():
+            if tuple(saved[key].shape) != tuple(value.shape):
+                raise ValueError(f"{where}: key {key} has shape {tuple(saved[key].shape)}, the configuration's "
+                                 f"model {tuple(value.shape)}")
+        restored = self.manager.restore(step, args=ocp.args.StandardRestore(expected))
+        leaves = [restored[leaf_name(path)] for path, _ in jax.tree_util.tree_flatten_with_path(like)[0]]
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves)
+
+    def close(self) -> None:
+        self.manager.close()
+
+
+def run_record(config: ExperimentConfig, cache: Cache) -> dict:
+    """What RUN/config.json holds."""
+    return {"config": config.to_json(), "cache": str(cache.path), "body_sha256": cache.body_sha256}
+
+
+def _differences(recorded: dict, record: dict) -> list[str]:
+    differences = record_differences(recorded.get("config", {}), record["config"], ignore=EXTENDABLE)
+    if recorded.get("body_sha256") != record["body_sha256"]:
+        differences.append("body model: the run was trained on another body model")
+    return differences
+
+
+class RunDir:
+    """The directory of one training run (layout in the module docstring)."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    @property
+    def config_path(self) -> Path:
+        return self.path / CONFIG
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / METRICS
+
+    def exists(self) -> bool:
+        return self.config_path.is_file()
+
+    def record(self) -> dict:
+        if not self.config_path.is_file():
+            raise FileNotFoundError(f"{self.config_path} not found: {self.path} is not a training run "
+                                    "(python -m autoavatar_jax.train)")
+        return json.loads(self.config_path.read_text())
+
+    def config(self) -> ExperimentConfig:
+        """The ExperimentConfig the run was trained with: what a run is, known before the slow
+        load."""
+        try:
+            return config_from_json(self.record()["config"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{self.config_path}: not a configuration this version can read ({error})") from error
+
+    def claim(self, record: dict, resume: bool) -> None:
+        """Makes the directory this run's: refuses another configuration's run, and a run that
+        exists unless resume; writes config.json."""
+        if not self.exists():
+            if (self.path / CHECKPOINTS).exists():
+                raise ValueError(f"{self.path} holds checkpoints but no {CONFIG}; use another --out")
+        else:
+            differences = _differences(self.record(), record)
+            if differences:
+                raise ValueError(f"{self.path} belongs to another configuration: " + "; ".join(differences))
+            if not resume:
+                raise ValueError(f"{self.path} already holds a run; pass --resume to continue it or use another --out")
+        files.write_json(self.config_path, record)
+
+    def checkpoints(self) -> Checkpoints:
+        return Checkpoints(self.path)
+
+    def latest_step(self) -> int | None:
+        with self.checkpoints() as checkpoints:
+            return checkpoints.latest_step()
+
+    def rewind_metrics(self, step: int) -> None:
+        """Drops logged steps after `step`: they are recomputed on resume, never repeated."""
+        if self.metrics_path.exists():
+            kept = [line for line in self.metrics_path.read_text().splitlines()
+                    if line and json.loads(line)["step"] <= step]
+            files.write_text(self.metrics_path, "".join(line + "\n" for line in kept))
+
+    def metrics(self) -> list[dict]:
+        if not self.metrics_path.exists():
+            return []
+        return [json.loads(line) for line in self.metrics_path.read_text().splitlines() if line]
+
+
+def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, ExperimentConfig]:
+    """A trained run as (Avatar, ExperimentConfig), from RUN/config.json and its last
+    checkpoint. cache (a `Cache` or its directory) defaults to the one it was trained on, and
+    provides the body; finished refuses a run whose training stopped early."""
+    run = RunDir(run_dir)
+    record, config = run.record(), run.config()
+    cache = cache if isinstance(cache, Cache) else Cache(record["cache"] if cache is None else cache)
+    if cache.body_sha256 != record["body_sha256"]:
+        raise ValueError(f"{run.path} was trained on another body model than {cache.path}'s")
+    context = cache.context(config.model)
+    with run.checkpoints() as checkpoints:
+        step = checkpoints.latest_step()
+        if step is None or (finished and step != config.train.total_steps):
+            raise ValueError(f"{run.path} holds no finished training: its last checkpoint is at step {step} of "
+                             f"{config.train.total_steps}; continue it with --resume")
+        # Only shapes are needed to restore into: no initialisation is compiled.
+        state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, context)))
+    return Avatar(state.params, context, config.model), config
+
+
+class MetricsLog:
+    """Appends logged steps to RUN/metrics.jsonl and, with TensorBoard on, writes the same
+    scalars as event files in RUN (`tensorboard --logdir RUN`). tensorboard: True requires
+    tensorboardX, None uses it when it is installed, False never."""
+
+    def __init__(self, run: RunDir, tensorboard: bool | None = None):
+        self.file = run.metrics_path.open("a")
+        self.writer = None
+        if tensorboard is not False:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError as error:
+                if tensorboard:
+                    raise ValueError("TensorBoard logging needs tensorboardX: python -m pip install tensorboardX") \
+                        from error
+            else:
+                self.writer = SummaryWriter(str(run.path))
+
+    def write(self, entry: dict) -> None:
+        """entry: {"step": int, name: number, ...}, one line of metrics.jsonl."""
+        self.file.write(json.dumps(entry) + "\n")
+        self.file.flush()
+        if self.writer is not None:
+            for name, value in entry.items():
+                if name != "step" and isinstance(value, (int, float)):
+                    self.writer.add_scalar(f"train/{name}", value, entry["step"])
+            self.writer.flush()
+
+    def close(self) -> None:
+        self.file.close()
+        if self.writer is not None:
+            self.writer.close()
