@@ -276,10 +276,7 @@ def render_mesh(vertices, faces, camera: Camera, color=(0.75, 0.78, 0.85), verte
         to_eye = -_unit_rows(interpolate(cam))
         shade = (_AMBIENT + _HEADLIGHT * np.abs(np.einsum("ij,ij->i", normal, to_eye))
                  + _FILL * np.abs(normal @ _FILL_DIRECTION))
-        if vertex_colors is None:
-            base = np.asarray(color, np.float64)
-        else:
-            base = interpolate(vertex_colors)
+        base = np.asarray(color, np.float64) if vertex_colors is None else interpolate(vertex_colors)
         image[fragments.pixel] = base * shade[:, None]
     return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8).reshape(height, width, 3)
 

@@ -241,10 +241,11 @@ def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, Experi
 class MetricsLog:
     """Appends logged steps to RUN/metrics.jsonl and, with TensorBoard on, writes the same
     scalars as event files in RUN (`tensorboard --logdir RUN`). tensorboard: True requires
-    tensorboardX, None uses it when it is installed, False never."""
+    tensorboardX, None uses it when it is installed, False never. resumed_at, the step a
+    resumed run restarts from: TensorBoard drops the events logged after it, as
+    `RunDir.rewind_metrics` drops the lines."""
 
-    def __init__(self, run: RunDir, tensorboard: bool | None = None):
-        self.file = run.metrics_path.open("a")
+    def __init__(self, run: RunDir, tensorboard: bool | None = None, resumed_at: int | None = None):
         self.writer = None
         if tensorboard is not False:
             try:
@@ -254,7 +255,14 @@ class MetricsLog:
                     raise ValueError("TensorBoard logging needs tensorboardX: python -m pip install tensorboardX") \
                         from error
             else:
-                self.writer = SummaryWriter(str(run.path))
+                self.writer = SummaryWriter(str(run.path), purge_step=None if resumed_at is None else resumed_at + 1)
+        self.file = run.metrics_path.open("a")
+
+    def __enter__(self) -> MetricsLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def write(self, entry: dict) -> None:
         """entry: {"step": int, name: number, ...}, one line of metrics.jsonl."""

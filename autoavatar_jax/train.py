@@ -33,6 +33,7 @@ from autoavatar_jax.model.avatar import Avatar, rollout
 from autoavatar_jax.model.losses import LossWeights, igr_loss
 from autoavatar_jax.runs import MetricsLog, RunDir, TrainState, init_state, make_optimizer, run_record
 
+
 def _frame_loss(avatar: Avatar, window, weights: LossWeights, frame, r):
     """The IGR loss (loss, terms) of a predicted frame against rollout step r's points."""
     return igr_loss(functools.partial(avatar.sdf, frame), window.surface_points[r], window.surface_normals[r],
@@ -156,6 +157,11 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
     final state. `max_steps` stops this call after that many steps (checkpointing where it
     stops), for time-sliced training; tensorboard as for `runs.MetricsLog`."""
     data = load_training_data(cache, config) if data is None else data
+    if (data.stages[1].history, data.stages[2].rollout) != (config.model.pose_frames - 1, config.train.rollout):
+        raise ValueError(f"the training data holds windows of {data.stages[1].history} poses before and "
+                         f"{data.stages[2].rollout} rollout steps, the configuration reads "
+                         f"{config.model.pose_frames - 1} and {config.train.rollout}: "
+                         "use load_training_data(cache, config)")
     run = RunDir(run_dir)
     run.claim(run_record(config, data.cache), resume)
     train_config = config.train
@@ -175,11 +181,11 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
 
         start, total = int(state.step), train_config.total_steps
         stop = total if max_steps is None else min(total, start + max_steps)
-        log = MetricsLog(run, tensorboard)
         started = last_time = time.perf_counter()
         last_step = start
-        with tqdm(total=total, initial=start, desc=f"train {config.model.method}", unit="step",
-                  disable=not show_progress) as bar:
+        with MetricsLog(run, tensorboard, resumed_at=start if start else None) as log, \
+                tqdm(total=total, initial=start, desc=f"train {config.model.method}", unit="step",
+                     disable=not show_progress) as bar:
             for step in range(start, stop):
                 stage = 1 if step < train_config.stage1_steps else 2
                 state, metrics = steps[stage](state, stages[stage], context)
@@ -195,7 +201,6 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
                 if done % train_config.checkpoint_every == 0 or done == total:
                     checkpoints.save(state)
                 bar.update(1)
-        log.close()
         if checkpoints.latest_step() != int(state.step):
             checkpoints.save(state)
     return state

@@ -25,9 +25,9 @@ import numpy as np
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import (
     ScanFractions,
-    inside_test,
     frame_at,
     frame_mesh,
+    inside_test,
     reads_before,
     rollout_inputs,
     rollouts,

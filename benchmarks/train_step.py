@@ -62,7 +62,8 @@ def time_stage(config, stage: int, data, caches, steps: int) -> dict:
     for _ in range(steps):
         state, _ = step(state, cache, context)
     jax.block_until_ready(state)
-    return {"compile_and_first_step_s": round(first, 2), "seconds_per_step": round((time.perf_counter() - started) / steps, 3)}
+    seconds = (time.perf_counter() - started) / steps
+    return {"compile_and_first_step_s": round(first, 2), "seconds_per_step": round(seconds, 3)}
 
 
 def main():

@@ -420,7 +420,8 @@ def parse_args(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", type=Path, required=True, help="a finished training run")
     parser.add_argument("--motion", required=True,
-                        help=f"an AMASS .npz, an AIST++ .pkl or {SYNTHETIC_PREFIX}<name> (e.g. {SYNTHETIC_PREFIX}dance)")
+                        help=f"an AMASS .npz, an AIST++ .pkl or {SYNTHETIC_PREFIX}<name> "
+                             f"(e.g. {SYNTHETIC_PREFIX}dance)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default RUN/animation-<motion>)")
     parser.add_argument("--pose-run", type=Path, default=None,
                         help="the pose baseline run that starts ours (default RUN/../pose)")

@@ -94,7 +94,8 @@ def _methods(text: str) -> list[str]:
     methods = [m.strip() for m in text.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
-        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; valid methods: {', '.join(METHODS)}")
+        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; "
+                         f"valid methods: {', '.join(METHODS)}")
     return list(dict.fromkeys(methods))
 
 

@@ -16,7 +16,8 @@ def perturbed(params, seed: int, scale: float):
 
 def count_writes(monkeypatch, module) -> list:
     """Records the path of every file that `module` writes through its `atomic_path` (every
-    writer of the project goes through `formats.atomic_path`); returns the growing list."""
+    writer of the project goes through `files.atomic_path`, so pass `autoavatar_jax.files`);
+    returns the growing list."""
     writes = []
     real_atomic_path = module.atomic_path
 

@@ -7,11 +7,10 @@ import pytest
 import trimesh
 from PIL import Image
 
+from autoavatar_jax.configs import get_config
 from autoavatar_jax.data import formats, motions
 from autoavatar_jax.meshing import MeshResult
-from autoavatar_jax.train import preset_config
 from experiments import animate
-
 
 FRAMES = 5
 
@@ -55,19 +54,19 @@ def test_animates_ours_from_the_pose_baseline(runs, tmp_path, capsys, monkeypatc
     stale.parent.mkdir(parents=True)
     stale.write_text("stale")
     # The last frame's prediction loses its surface: it must be reported, not crash anything.
-    real_mesh = animate.predicted_mesh
+    real_meshes = animate.segment_meshes
 
-    def losing_the_last(params, context, config, settings, inputs, predicted, reference, start, step):
-        mesh = real_mesh(params, context, config, settings, inputs, predicted, reference, start, step)
-        last = config.uses_heights and step == predicted.shape[1]
-        return mesh._replace(vertices=mesh.vertices[:0], faces=mesh.faces[:0]) if last else mesh
+    def losing_the_last(segment, settings):
+        for frame, mesh in real_meshes(segment, settings):
+            last = segment.avatar.config.uses_heights and frame == segment.first + segment.num_frames - 1
+            yield frame, (mesh._replace(vertices=mesh.vertices[:0], faces=mesh.faces[:0]) if last else mesh)
 
-    monkeypatch.setattr(animate, "predicted_mesh", losing_the_last)
+    monkeypatch.setattr(animate, "segment_meshes", losing_the_last)
     code = animate.main(["--run", str(runs / "ours"), "--motion", "synthetic:dance", "--frames", str(FRAMES),
                          "--mesh-resolution", "32", "--out", str(out), "--quiet"])
     assert code == 0, capsys.readouterr().err
     record = json.loads((out / "animation.json").read_text())
-    history = preset_config("quick").history
+    history = get_config("quick").model.history
     assert record["frames"] == FRAMES and record["method"] == "ours"
     assert record["history_frames_from_pose_run"] == history
     assert [f["predicted_by"] for f in record["per_frame"]] == ["pose"] * history + ["ours"] * (FRAMES - history)

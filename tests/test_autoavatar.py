@@ -12,12 +12,13 @@ from autoavatar_jax.model.autoavatar import (
     AutoAvatar,
     ModelConfig,
     build_context,
-    decoder_of,
-    encode_heights,
     frame_sdf,
     freeze_extremities,
+    posed_frame,
 )
+from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.decoder import SDFDecoder
+
 from helpers import perturbed
 
 
@@ -66,12 +67,13 @@ def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body
     variants_h = jnp.stack([heights, heights + 0.01] + [heights] * frames)
     variants_p = jnp.stack([poses, poses] + [poses.at[i].add(bend) for i in range(frames)])
 
+    avatar = Avatar(params, context16, config)
+
     @jax.jit
     def features_and_sdf(h, p):
-        features = net.apply(params, context16, h, p, method=AutoAvatar.encode)
+        features = avatar.features(h, p)
         # Every variant is decoded in the base pose, so the SDF differs only through features.
-        sdf = frame_sdf(decoder_of(net, params), context16, features, poses[-1], config)
-        return features, sdf(queries)
+        return features, avatar.sdf(posed_frame(context16, poses[-1], features), queries)
 
     features, sdf = jax.vmap(features_and_sdf)(variants_h, variants_p)
     assert features.shape == (len(variants_h), n, 64) and sdf.shape == (len(variants_h), 64)
@@ -110,10 +112,10 @@ def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
     t = after.mean(0) - before.mean(0) @ r.T
     np.testing.assert_allclose(after, before @ r.T + t, atol=1e-5)
     queries = before[:: n // 200][:200] + 0.02 * np.asarray(jax.random.normal(jax.random.key(3), (200, 3)))
-    sdf_rest = frame_sdf(decoder, context16, features, rest, config)
-    sdf_moved = frame_sdf(decoder, context16, features, moved, config)
-    expected = np.asarray(jax.jit(sdf_rest)(jnp.asarray(queries, jnp.float32)))
-    got = np.asarray(jax.jit(sdf_moved)(jnp.asarray(queries @ r.T + t, jnp.float32)))
+    sdf = jax.jit(lambda pose, points: frame_sdf(decoder, posed_frame(context16, pose, features), points,
+                                                 config.neighbours))
+    expected = np.asarray(sdf(rest, jnp.asarray(queries, jnp.float32)))
+    got = np.asarray(sdf(moved, jnp.asarray(queries @ r.T + t, jnp.float32)))
     assert np.std(expected) > 1e-3
     np.testing.assert_allclose(got, expected, atol=2e-5)
 
@@ -140,10 +142,9 @@ def test_body_prior_starts_at_the_body(context16, small_body):
 
     @jax.jit
     def at_offsets(params):
-        features = net.apply(params, context16, heights, poses, method=AutoAvatar.encode)
-        sdf = frame_sdf(decoder_of(net, params), context16, features, poses[-1], config)
+        avatar = Avatar(params, context16, config)
         points = vertices[None] + offsets[:, None, None] * normals[None]
-        return sdf(points.reshape(-1, 3)).reshape(3, -1)
+        return avatar.sdf(avatar.frame(heights, poses), points.reshape(-1, 3)).reshape(3, -1)
 
     # Tangent planes of neighbours a few centimetres apart sit a few millimetres off a curved
     # surface; the residual network learns that, the prior only has to be close and monotone.
@@ -174,12 +175,12 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
         params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
 
         def reencode(context):
-            features = net.apply(params, context, heights, poses, method=AutoAvatar.encode)
-            sdf = frame_sdf(decoder_of(net, params), context, features, poses[-1], method_config)
-            return encode_heights(context, sdf, poses[-1], method_config)
+            avatar = Avatar(params, context, method_config)
+            return avatar.encode(avatar.frame(heights, poses))
 
         error = np.abs(np.asarray(jax.jit(reencode)(context) - target))
         uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
         error_uncalibrated = np.abs(np.asarray(jax.jit(reencode)(uncalibrated) - target))
         assert np.median(error) < 1e-3, (method, np.median(error))
-        assert np.median(error) < 0.4 * np.median(error_uncalibrated), (method, np.median(error), np.median(error_uncalibrated))
+        ratio = np.median(error) / np.median(error_uncalibrated)
+        assert ratio < 0.4, (method, np.median(error), np.median(error_uncalibrated))

@@ -1,30 +1,22 @@
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
 
-from autoavatar_jax.data.prepare import load_manifest, load_subject_body, simplified_scan
-from autoavatar_jax.metrics import inside_fractions, scan_inside
-from helpers import perturbed
-
-from autoavatar_jax import evaluate
+from autoavatar_jax.configs import REPORTED_STEPS, EvaluationConfig
+from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import (
-    REPORTED_STEPS,
-    EvaluationSettings,
     ScanFractions,
-    SequenceScores,
+    StepRecord,
+    frame_at,
     height_errors,
-    load_registrations,
-    rollout,
     rollout_inputs,
+    rollouts,
     start_frames,
-    step_history,
-    step_sdf,
     summarise,
 )
+from autoavatar_jax.metrics import inside_fractions, scan_inside
 from autoavatar_jax.model.autoavatar import (
     AutoAvatar,
     ModelConfig,
@@ -32,38 +24,45 @@ from autoavatar_jax.model.autoavatar import (
     encode_heights,
     frame_sdf,
     freeze_extremities,
+    posed_frame,
 )
+from autoavatar_jax.model.avatar import Avatar
 
+from helpers import perturbed
 
 
 def test_start_frames_bookkeeping():
     # Every 20th frame, with 30 frames from each start inside the sequence.
-    np.testing.assert_array_equal(start_frames(120, history=3), [20, 40, 60, 80])
-    np.testing.assert_array_equal(start_frames(240, history=3), np.arange(20, 211, 20))
+    np.testing.assert_array_equal(start_frames(120, 3, 30, 20), [20, 40, 60, 80])
+    np.testing.assert_array_equal(start_frames(240, 3, 30, 20), np.arange(20, 211, 20))
     # The TCN reads 15 poses before its first prediction: 20 still has them.
-    np.testing.assert_array_equal(start_frames(120, history=15), [20, 40, 60, 80])
-    np.testing.assert_array_equal(start_frames(100, history=25), [40, 60])
-    assert start_frames(49, history=3).size == 0
-    assert REPORTED_STEPS == (1, 2, 4, 8, 16, 30)
+    np.testing.assert_array_equal(start_frames(120, 15, 30, 20), [20, 40, 60, 80])
+    np.testing.assert_array_equal(start_frames(100, 25, 30, 20), [40, 60])
+    assert start_frames(49, 3, 30, 20).size == 0
+    assert REPORTED_STEPS == (1, 2, 4, 8, 16, 30) == EvaluationConfig().steps
     with pytest.raises(ValueError, match="every"):
-        start_frames(100, history=3, every=0)
+        start_frames(100, 3, 30, every=0)
+
+
+def _live_avatar(small_body, method):
+    """An untrained avatar (paper decoder) with perturbed weights, so every input matters."""
+    model, layout = small_body
+    config = ModelConfig(method=method, uv_resolution=16, neighbours=8, decoder_hidden=32)
+    context = build_context(model, layout, config)
+    n = model.num_vertices
+    params = jax.jit(AutoAvatar(config).init)(jax.random.key(0), context, jnp.zeros((3, n)),
+                                              jnp.zeros((config.pose_frames, 75)), jnp.zeros((4, 3)))
+    return Avatar(perturbed(params, 1, 1e-2), context, config)
 
 
 @pytest.fixture(scope="module")
-def live_model(small_body):
-    """An untrained 'ours' (paper decoder) with perturbed weights, so every input matters."""
-    model, layout = small_body
-    config = ModelConfig(uv_resolution=16, neighbours=8, decoder_hidden=32)
-    context = build_context(model, layout, config)
-    net = AutoAvatar(config)
-    n = model.num_vertices
-    params = jax.jit(net.init)(jax.random.key(0), context, jnp.zeros((3, n)), jnp.zeros((4, 75)), jnp.zeros((4, 3)))
-    params = perturbed(params, 1, 1e-2)
-    return config, context, params
+def live_avatar(small_body):
+    return _live_avatar(small_body, "ours")
 
 
-def test_rollout_reads_ground_truth_then_its_own_predictions(live_model):
-    config, context, params = live_model
+def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
+    avatar = live_avatar
+    config, context, params = avatar.config, avatar.context, avatar.params
     n = context.body.num_vertices
     length, horizon = 12, 3
     poses = 0.1 * jax.random.normal(jax.random.key(2), (length, 75))
@@ -71,41 +70,60 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_model):
     starts = np.array([3, 6])
     inputs = rollout_inputs(poses, heights, starts, config, horizon)
     assert inputs.poses.shape == (2, 3 + horizon, 75) and inputs.history.shape == (2, 3, n)
-    predicted, reference = jax.jit(rollout, static_argnums=(2, 4))(params, context, config, inputs, horizon)
-    assert predicted.shape == (2, horizon, n) and reference.shape[:2] == (2, n)
+    result = rollouts(avatar, inputs)
+    predicted = result.heights
+    assert predicted.shape == (2, horizon, n)
+    assert result.frames.features.shape[:2] == (2, horizon) and result.frames.vertices.shape == (2, horizon, n, 3)
 
-    # Start 6, step by step by hand: ground truth 3..5 first, then the predictions.
+    # Start 6, step by step by hand, from the network's own encode and decode: ground truth
+    # 3..5 first, then the predictions; the extremities held on the vertices, not the observers.
     net = AutoAvatar(config)
     decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
+    queries = jnp.asarray(context.body.v_template[::40] + 0.01)
 
     @jax.jit
     def by_hand(history, window, first, frozen):
         features = net.apply(params, context, history, window, method=AutoAvatar.encode)
         features = jnp.where(frozen, freeze_extremities(features, first, context.extremity), features)
-        sdf = frame_sdf(decode, context, features, window[-1], config)
-        return features, encode_heights(context, sdf, window[-1], config)
+        frame = posed_frame(context, window[-1], features)
+        sdf = lambda points: frame_sdf(decode, frame, points, config.neighbours)  # noqa: E731
+        return features, encode_heights(sdf, frame.vertices, frame.normals, config), sdf(queries)
 
+    decoded = jax.jit(lambda frame: avatar.sdf(frame, queries))
     history = heights[3:6]
-    first = jnp.zeros((n, reference.shape[-1]))
+    first = jnp.zeros((n, result.frames.features.shape[-1]))
     for k in range(horizon):
         window = poses[6 + k - 3 : 6 + k + 1]
-        features, expected = by_hand(history, window, first, k > 0)
+        features, expected, expected_sdf = by_hand(history, window, first, k > 0)
         if k == 0:
             first = features
         # Two capped solves to the 1e-5 m tolerance, in differently fused programs, agree to 0.05 mm.
         np.testing.assert_allclose(predicted[1, k], expected, atol=5e-5)
-        np.testing.assert_array_equal(step_history(inputs.history[1], predicted[1], k + 1)[:3 - k], history[:3 - k])
+        # The kept frame is the step's surface: decoding it needs no encoder.
+        np.testing.assert_allclose(decoded(frame_at(result, 1, k + 1)), expected_sdf, atol=1e-5)
         history = jnp.concatenate([history[1:], predicted[1, k][None]], axis=0)
     assert float(jnp.abs(predicted[1, 1] - predicted[1, 0]).max()) > 1e-4
+    # Re-encoding a kept frame gives back the rollout's heights of that step.
+    np.testing.assert_allclose(jax.jit(avatar.encode)(frame_at(result, 1, 2)), predicted[1, 1], atol=5e-5)
 
-    # step_sdf rebuilds a step's surface: its heights are the rollout's.
-    @jax.jit
-    def reencoded(predicted, reference):
-        sdf = step_sdf(params, context, config, inputs.poses[1], inputs.history[1], predicted, reference, 2)
-        return encode_heights(context, sdf, inputs.poses[1][-horizon + 1], config)
 
-    again = reencoded(predicted[1], reference[1])
-    np.testing.assert_allclose(again, predicted[1, 1], atol=5e-5)
+def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(small_body):
+    """A baseline's rollout re-encodes nothing (zero heights) yet keeps every step's frame:
+    head, hands and feet hold the first step's features, the rest follows the poses."""
+    avatar = _live_avatar(small_body, "pose")
+    n = avatar.context.body.num_vertices
+    poses = 0.2 * jax.random.normal(jax.random.key(4), (8, 75))
+    inputs = rollout_inputs(poses, jnp.zeros((8, n)), np.array([3]), avatar.config, 3)
+    result = rollouts(avatar, inputs)
+    assert np.all(np.asarray(result.heights) == 0.0)
+    features = np.asarray(result.frames.features[0])
+    mask = np.asarray(avatar.context.extremity)[np.asarray(avatar.context.observers)]
+    held, free = mask == 1.0, mask == 0.0
+    assert held.any() and free.any()
+    np.testing.assert_array_equal(features[2][held], features[0][held])
+    assert np.abs(features[2][free] - features[0][free]).max() > 1e-4
+    unheld = jax.jit(avatar.frame)(inputs.history[0], inputs.poses[0, 2:6]).features
+    np.testing.assert_allclose(features[2][free], np.asarray(unheld)[free], atol=1e-6)
 
 
 def test_height_errors():
@@ -114,23 +132,31 @@ def test_height_errors():
     np.testing.assert_allclose(height_errors(predicted, truth, -0.02), [0.0025])
 
 
+def _records(sequence, start, distances, volumes):
+    steps = (1, 2, 4)
+    return [StepRecord(sequence, 0, start, step, start + step - 1, d, v, None, 10, 100)
+            for step, d, v in zip(steps, distances, volumes)]
+
+
 def test_summarise_averages_every_start_and_counts_missing_surfaces():
-    settings = EvaluationSettings(steps=(1, 2, 4))
-    a = SequenceScores("a", np.array([20, 40]), np.array([[1.0, 2.0, np.nan], [3.0, 4.0, 5.0]]),
-                       np.array([[0.1, 0.3], [0.2, 0.5]]), {}, 0, 0)
-    b = SequenceScores("b", np.array([20]), np.array([[5.0, 9.0, 7.0]]), np.array([[0.3, 0.1]]), {}, 0, 0)
-    summary = summarise([a, b], settings)
+    settings = EvaluationConfig(steps=(1, 2, 4))
+    records = (_records("a", 20, [1.0, 2.0, np.nan], [None, 0.1, 0.3])
+               + _records("a", 40, [3.0, 4.0, 5.0], [None, 0.2, 0.5])
+               + _records("b", 20, [5.0, 9.0, 7.0], [None, 0.3, 0.1]))
+    unreported = StepRecord("b", 0, 20, 3, 22, None, None, None, 1000, 1000)
+    summary = summarise(records + [unreported], settings)
     assert summary["starts"] == 3 and summary["missing_surfaces"] == 1
     assert summary["scan_to_pred_mm"] == pytest.approx({"1": 3.0, "2": 5.0, "4": 6.0})
     assert summary["volume_change_mse"] == pytest.approx({"2": 0.2, "4": 0.3})
-    without_volume = dataclasses.replace(b, volume_change=None)
-    assert summarise([a, without_volume], settings)["volume_change_mse"] is None
+    assert summary["query_ratio"] == 0.1  # meshes made for pictures only do not count
+    without_volume = records[:-1] + [StepRecord("b", 0, 20, 4, 23, 7.0, None, None, 10, 100)]
+    assert summarise(without_volume, settings)["volume_change_mse"] is None
     empty = summarise([], settings)
     assert empty["starts"] == 0 and empty["scan_to_pred_mm"] == {"1": None, "2": None, "4": None}
 
 
 def _scan_to_registration_mm(cache, registrations, faces, name, t, frame):
-    scan, _ = simplified_scan(cache, name, t)
+    scan, _ = cache.scan(name, t)
     mesh = trimesh.Trimesh(registrations[name][frame], faces, process=False)
     return 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
 
@@ -139,31 +165,32 @@ def test_registrations_are_aligned_with_the_scans(tiny_cache):
     """Each frame's registration is the surface its scan samples: the scan of frame t lies on
     registration t, nearer than on the registrations two frames around it."""
     names = ["jumping_jacks", "one_leg_jump"]
-    registrations, why = load_registrations(tiny_cache, names)
+    cache = Cache(tiny_cache)
+    registrations, why = cache.registrations(names)
     assert why is None
-    manifest = load_manifest(tiny_cache)
-    faces = np.asarray(load_subject_body(manifest["data_root"], "90001").model.faces)
+    faces = np.asarray(cache.body().faces)
     for name in names:
-        assert registrations[name].shape[0] == manifest["sequences"][name]["frames"]
+        assert registrations[name].shape[0] == cache.sequences[name]["frames"]
         for t in (3, 6):
-            on, before, after = (_scan_to_registration_mm(tiny_cache, registrations, faces, name, t, f)
+            on, before, after = (_scan_to_registration_mm(cache, registrations, faces, name, t, f)
                                  for f in (t, t - 2, t + 2))
             assert on < 0.7 * min(before, after), (name, t, on, before, after)
 
 
 def test_scan_fractions_pair_frames_and_are_read_once(tiny_cache, monkeypatch):
-    registrations, _ = load_registrations(tiny_cache, ["jumping_jacks"])
+    cache = Cache(tiny_cache)
+    registrations, _ = cache.registrations(["jumping_jacks"])
     offsets = np.random.default_rng(0).uniform(-0.025, 0.025, (4, 3))
     reads = []
-    real = evaluate.simplified_scan
-    monkeypatch.setattr(evaluate, "simplified_scan", lambda *a: reads.append(a[1:]) or real(*a))
-    fractions = ScanFractions(tiny_cache, registrations, offsets)
+    real = cache.scan
+    monkeypatch.setattr(cache, "scan", lambda *a: reads.append(a) or real(*a))
+    fractions = ScanFractions(cache, registrations, offsets)
     first = fractions("jumping_jacks", 5)
     again = fractions("jumping_jacks", 5)
     assert reads == [("jumping_jacks", 5)] and again is first
-    vertices, faces = real(tiny_cache, "jumping_jacks", 5)
+    vertices, faces = real("jumping_jacks", 5)
     expected = inside_fractions(lambda p: scan_inside(vertices, faces, p), registrations["jumping_jacks"][5], offsets)
     np.testing.assert_array_equal(first, expected)
-    other, _ = real(tiny_cache, "jumping_jacks", 9)
+    other, _ = real("jumping_jacks", 9)
     assert not np.array_equal(other, vertices)
     assert 0.2 < first.mean() < 0.8  # points around a surface: about half inside

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from autoavatar_jax.data import formats
-from experiments import dfaust
-from helpers import count_writes
+from autoavatar_jax import files
+from experiments import dfaust, report
 
+from helpers import count_writes
 
 
 def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
@@ -35,14 +35,27 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     assert len(list((out / "renders").glob("*.png"))) >= 2
     timings = json.loads((out / "timings.json").read_text())
     assert {"data", "preprocessing", "training ours", "evaluation pose", "report"} <= set(timings)
+    # The meshes kept for the renders: each evaluation sequence's first start at both reported
+    # steps, and every step of the GIF's (which here are the same two).
+    meshes = report.load_meshes(out / "eval" / "ours-meshes.npz")
+    assert set(meshes) == {("interpolation", "chicken_wings", 10, 1), ("interpolation", "chicken_wings", 10, 2),
+                           ("extrapolation", "one_leg_jump", 4, 1), ("extrapolation", "one_leg_jump", 4, 2)}
+    assert all(len(m.faces) and m.vertices.dtype == np.float32 for m in meshes.values())
 
 
 def test_the_size_flags_reach_the_training_runs(tiny_experiment):
+    from autoavatar_jax.configs import get_config
+    from autoavatar_jax.runs import RunDir
+
+    recorded = json.loads((tiny_experiment / "experiment.json").read_text())["config"]
     for method in ("ours", "pose"):
-        record = json.loads((tiny_experiment / "train" / method / "config.json").read_text())["train"]
-        assert record["uv_resolution"] == 16 and record["method"] == method
-        assert record["stage1_points"] == [64, 64, 32] and record["stage2_points"] == [32, 32, 16]
-        assert (record["stage1_steps"], record["stage2_steps"]) == (3, 2)
+        config = RunDir(tiny_experiment / "train" / method).config()
+        assert config.model.uv_resolution == 16 and config.model.method == method
+        assert config.train.stage1_points == (64, 64, 32) and config.train.stage2_points == (32, 32, 16)
+        assert (config.train.stage1_steps, config.train.stage2_steps) == (3, 2)
+        # Everything else is the quick preset's, and the experiment records the same tree.
+        assert config.model.neighbours == get_config("quick").model.neighbours and config.model.body_prior
+        assert {**config.to_json(), "model": {**config.to_json()["model"], "method": "ours"}} == recorded
 
 
 def test_a_score_recomputed_by_hand(tiny_experiment):
@@ -54,31 +67,47 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     import jax.numpy as jnp
     from skimage.measure import marching_cubes
 
-    from autoavatar_jax.data.prepare import load_sequence_arrays, pose_body, simplified_scan
-    from autoavatar_jax.evaluate import EvaluationSettings, load_registrations
+    from autoavatar_jax.body.model import pose_body
+    from autoavatar_jax.data.cache import Cache
     from autoavatar_jax.meshing import grid_for_box
     from autoavatar_jax.metrics import cube_offsets, inside_fractions, scan_inside, volume_change_mse
-    from autoavatar_jax.model.autoavatar import AutoAvatar, decoder_of, encode_heights, frame_sdf, freeze_extremities
-    from autoavatar_jax.train import load_run
+    from autoavatar_jax.model.autoavatar import (
+        AutoAvatar,
+        encode_heights,
+        frame_sdf,
+        freeze_extremities,
+        posed_frame,
+    )
+    from autoavatar_jax.runs import load_run
 
     out = tiny_experiment
-    config, params, context = load_run(out / "train" / "ours", out / "cache-quick")
-    model_config = config.model_config()
+    cache = Cache(out / "cache-quick")
+    avatar, config = load_run(out / "train" / "ours", cache)
+    params, context, model_config = avatar.params, avatar.context, avatar.config
     net = AutoAvatar(model_config)
-    arrays = load_sequence_arrays(out / "cache-quick", "chicken_wings")
+    arrays = cache.arrays("chicken_wings")
     poses, heights = np.asarray(arrays["poses"]), np.asarray(arrays["heights"])
+
+    def decode(*args):
+        return net.apply(params, *args, method=AutoAvatar.decode)
+
+    def sdf_of(features, pose):
+        frame = posed_frame(context, pose, features)
+        return lambda points: frame_sdf(decode, frame, points, model_config.neighbours)
 
     encode = jax.jit(lambda history, window: net.apply(params, context, history, window, method=AutoAvatar.encode))
     # Step 1 predicts frame 10 from the ground truth of frames 7-9; step 2 frame 11 from 8, 9
     # and step 1's re-encoded prediction, head, hands and feet held at step 1's features.
     first = encode(heights[7:10], poses[7:11])
-    sdf1 = frame_sdf(decoder_of(net, params), context, first, poses[10], model_config)
-    predicted = jax.jit(lambda: encode_heights(context, sdf1, poses[10], model_config))()
+    sdf1 = sdf_of(first, poses[10])
+    posed = posed_frame(context, poses[10], first)
+    predicted = jax.jit(lambda: encode_heights(sdf1, posed.vertices, posed.normals, model_config))()
     second = encode(jnp.concatenate([heights[8:10], predicted[None]]), poses[8:12])
     second = freeze_extremities(second, first, context.extremity)
-    sdf2 = jax.jit(frame_sdf(decoder_of(net, params), context, second, poses[11], model_config))
+    sdf2 = jax.jit(sdf_of(second, poses[11]))
 
-    settings = EvaluationSettings(mesh_resolution=32)
+    settings = config.evaluation
+    assert settings.mesh_resolution == 32
     scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours"]
     for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):
         body = pose_body(context.body, poses[frame : frame + 1])[0][0]
@@ -89,7 +118,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
         vertices, faces, _, _ = marching_cubes(values, 0.0, spacing=(grid.voxel,) * 3)
         mesh = trimesh.Trimesh(vertices + grid.origin, faces, process=False)
         by_hand, other_frame = (
-            1000.0 * trimesh.proximity.closest_point(mesh, simplified_scan(out / "cache-quick", "chicken_wings", t)[0])[1].mean()
+            1000.0 * trimesh.proximity.closest_point(mesh, cache.scan("chicken_wings", t)[0])[1].mean()
             for t in (frame, frame + 1 if step == 1 else frame - 1)
         )
         table = scores["scan_to_pred_mm"][str(step)]
@@ -98,14 +127,16 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
     # The volume change at step 2: inside fractions at the cube points around the
     # registrations of frames 10 and 11, the prediction's from steps 1 and 2, the scans' own.
-    registrations, why = load_registrations(out / "cache-quick", ["chicken_wings"])
+    registrations, why = cache.registrations(["chicken_wings"])
     assert why is None
     offsets = cube_offsets(settings.seed, settings.cube_points, settings.cube_size)
     predicted, scanned = [], []
     for frame, sdf in zip((10, 11), (jax.jit(sdf1), sdf2)):
         centers = registrations["chicken_wings"][frame]
-        predicted.append(inside_fractions(lambda p: np.asarray(sdf(jnp.asarray(p, jnp.float32))) < 0.0, centers, offsets))
-        scan_vertices, scan_faces = simplified_scan(out / "cache-quick", "chicken_wings", frame)
+        predicted.append(
+            inside_fractions(lambda p: np.asarray(sdf(jnp.asarray(p, jnp.float32))) < 0.0, centers, offsets)
+        )
+        scan_vertices, scan_faces = cache.scan("chicken_wings", frame)
         scanned.append(inside_fractions(lambda p: scan_inside(scan_vertices, scan_faces, p), centers, offsets))
     keep = np.asarray(context.extremity) < 0.5
     volume = volume_change_mse(np.stack(scanned), np.stack(predicted), keep)
@@ -114,7 +145,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
 def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):
     out = tiny_experiment
-    writes = count_writes(monkeypatch, formats)
+    writes = count_writes(monkeypatch, files)
 
     def refuse(*args, **kwargs):
         raise AssertionError("a finished stage ran again")
@@ -152,11 +183,13 @@ def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):
 
 
 def test_evaluation_bookkeeping_of_the_settings():
-    from autoavatar_jax.evaluate import EvaluationSettings
+    from autoavatar_jax.configs import EvaluationConfig
 
-    settings = EvaluationSettings()
+    settings = EvaluationConfig()
     assert settings.horizon == 30
     assert settings.volume_steps == (2, 4, 8, 16, 30)
     assert settings.inside_steps == (1, 2, 3, 4, 7, 8, 15, 16, 29, 30)
     with pytest.raises(ValueError, match="increasing"):
-        EvaluationSettings(steps=(2, 1))
+        EvaluationConfig(steps=(2, 1))
+    with pytest.raises(ValueError, match="power of two"):
+        EvaluationConfig(mesh_resolution=48)

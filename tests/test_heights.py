@@ -261,7 +261,8 @@ def test_matches_dense_brute_force():
 
     def field(p):
         x = p - jnp.asarray(CENTER, p.dtype)
-        pert = (jnp.asarray(amp, p.dtype) * jnp.sin(x @ jnp.asarray(k.T, p.dtype) + jnp.asarray(phase, p.dtype))).sum(-1)
+        waves = jnp.sin(x @ jnp.asarray(k.T, p.dtype) + jnp.asarray(phase, p.dtype))
+        pert = (jnp.asarray(amp, p.dtype) * waves).sum(-1)
         return jnp.linalg.norm(x, axis=-1) - R + pert
 
     num = 400

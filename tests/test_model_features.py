@@ -140,7 +140,8 @@ def test_decoder_gradients_match_finite_differences(cloud_decoder):
     distance = np.sort(np.linalg.norm(queries[:, None] - np.asarray(observers)[None], axis=-1), axis=1)
     stable = queries[distance[:, 20] - distance[:, 19] > 0.01][:24]
     assert len(stable) == 24
-    check_grads(jax.jit(lambda q: sdf(params, q, observers, normals)), (jnp.asarray(stable),), order=1, modes=["rev", "fwd"])
+    check_grads(jax.jit(lambda q: sdf(params, q, observers, normals)), (jnp.asarray(stable),), order=1,
+                modes=["rev", "fwd"])
 
 
 def test_fourier_encoding_values():
@@ -190,7 +191,8 @@ def test_igr_loss_terms_against_numpy():
     for name, reference in expected.items():
         assert reference > 1e-3, name  # every term is live on this field
         np.testing.assert_allclose(terms[name], reference, rtol=1e-5, err_msg=name)
-    weighted = 3.0 * expected["surface"] + 0.5 * expected["normal"] + 0.25 * expected["eikonal"] + 2.0 * expected["off_surface"]
+    weighted = (3.0 * expected["surface"] + 0.5 * expected["normal"] + 0.25 * expected["eikonal"]
+                + 2.0 * expected["off_surface"])
     np.testing.assert_allclose(total, weighted, rtol=1e-5)
     values, gradient_of_double = sdf_and_gradient(lambda x: 2.0 * field(x), surface)
     np.testing.assert_allclose(values, 2.0 * value(s), rtol=1e-5, atol=1e-7)

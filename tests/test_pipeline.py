@@ -7,21 +7,21 @@ of its pool points and normals, whose y coordinate is the point's pool index.
 
 import json
 import os
+import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from autoavatar_jax.configs import get_config
+from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import (
-    PAPER_STAGE1,
-    QUICK_STAGE2,
     DeviceCache,
     PointCounts,
     Window,
     device_cache_from_arrays,
     load_device_cache,
-    point_counts,
     sample_batch,
     sample_window,
     source_frame,
@@ -37,6 +37,8 @@ SPLIT = {
     "empty": [],
 }
 COUNTS = PointCounts(surface=16, perturbed=24, uniform=2048)
+# The paper's stage-1 point counts, larger than the fake cache's pools.
+PAPER_STAGE1 = PointCounts(*get_config("paper").train.stage1_points)
 
 
 def fake_sequence(seq_id, frames, rng):
@@ -56,13 +58,12 @@ def fake_sequence(seq_id, frames, rng):
 
 def write_cache(root, sequences=SEQUENCES, split=SPLIT, corrupt=None):
     rng = np.random.default_rng(0)
+    # Only "split" and "sequences" are read; the rest is there as in a real manifest.
     manifest = {
         "subject": "90001",
-        "preset": "quick",
-        "settings": {"h_min": -0.02, "h_max": 0.08, "points_per_frame": P},
+        "settings": {"h_min": -0.02, "h_max": 0.08, "points": P},
         "sequences": {name: {"frames": frames} for name, (_, frames) in sequences.items()},
         "split": split,
-        "body": {"num_vertices": N},
     }
     for name, (seq_id, frames) in sequences.items():
         os.makedirs(root / name)
@@ -136,6 +137,28 @@ def test_load_reads_layout_and_windows_stay_inside_ranges(cache):
     assert not {(2, t) for t in (2, 3, 4, 5)} & seen
 
 
+class RecordingCache(Cache):
+    """A Cache that records which (sequence, array) pairs are read."""
+
+    def array(self, name, array):
+        self.read.append((name, array))
+        return super().array(name, array)
+
+
+def test_load_from_an_open_cache(cache_dir, cache):
+    # An open Cache loads the same as its directory.
+    opened = RecordingCache(cache_dir)
+    opened.read = []
+    from_cache = load_device_cache(opened, "train", history=3, rollout=2)
+    for field in ("poses", "heights", "points", "normals", "window_starts"):
+        np.testing.assert_array_equal(getattr(from_cache, field), getattr(cache, field), err_msg=field)
+    assert from_cache.ranges == cache.ranges and from_cache.window_length == cache.window_length
+    # Only the four arrays the device needs, of the split's sequences (seq_c's short range
+    # included: it is read and checked before it is left out), each once.
+    assert sorted(opened.read) == sorted((n, a) for n in ("seq_a", "seq_b", "seq_c")
+                                         for a in ("poses", "heights", "points", "normals"))  # fmt: skip
+
+
 def test_other_splits_and_short_ranges(cache_dir):
     interpolation = load_device_cache(cache_dir, "interpolation", history=3, rollout=1)
     assert decode(np.asarray(interpolation.poses[:, 0]))[1].tolist() == [5, 6, 7, 8, 9]
@@ -148,15 +171,21 @@ def test_other_splits_and_short_ranges(cache_dir):
 
 
 def test_load_errors(cache_dir, tmp_path):
-    with pytest.raises(ValueError, match="no split 'test'.*train, interpolation"):
+    message = re.escape(f"{cache_dir} has no split 'test'; it has train, interpolation, extrapolation")
+    with pytest.raises(ValueError, match=message):
         load_device_cache(cache_dir, "test")
+    with pytest.raises(FileNotFoundError, match=r"manifest\.json not found.*not a finished"):
+        load_device_cache(tmp_path / "nothing", "train")
     with pytest.raises(ValueError, match="'empty'.* is empty"):
         load_device_cache(cache_dir, "empty")
     with pytest.raises(ValueError, match="rollout must be a positive integer"):
         load_device_cache(cache_dir, "train", rollout=0)
-    broken = write_cache(tmp_path, corrupt="seq_b")
+    broken = write_cache(tmp_path / "broken", corrupt="seq_b")
     with pytest.raises(ValueError, match="'seq_b'.*manifest 12, poses 12, heights 11"):
         load_device_cache(broken, "train")
+    stray = write_cache(tmp_path / "stray", split={"train": [["seq_a", 0, 10], ["seq_z", 0, 5]]})
+    with pytest.raises(ValueError, match="split 'train' of .*: sequence 'seq_z' is not in the manifest"):
+        load_device_cache(stray, "train")
 
 
 def test_from_arrays_and_source_frame():
@@ -180,13 +209,18 @@ def test_from_arrays_and_source_frame():
 
 
 def test_point_counts():
-    assert PAPER_STAGE1 == PointCounts(surface=10000, perturbed=10000, uniform=2000)
-    assert point_counts("paper", 2) == PointCounts(1000, 1000, 500)
-    assert point_counts("quick", 2) is QUICK_STAGE2
+    # The configurations' point counts per stage, as the PointCounts training draws.
+    paper, quick = get_config("paper").train, get_config("quick").train
+    assert PointCounts(surface=10000, perturbed=10000, uniform=2000) == PAPER_STAGE1
+    assert PointCounts(*paper.stage2_points) == PointCounts(1000, 1000, 500)
+    assert PointCounts(*quick.stage1_points) == PointCounts(1024, 1024, 256)
+    assert PointCounts(*quick.stage2_points) == PointCounts(512, 512, 256)
     assert PAPER_STAGE1.sigma == 0.1 and PAPER_STAGE1.margin == 0.1
     assert jax.tree_util.tree_leaves(PAPER_STAGE1) == []
-    with pytest.raises(ValueError, match="preset"):
-        point_counts("fast", 1)
+    with pytest.raises(ValueError, match="unknown preset 'fast'"):
+        get_config("fast")
+    with pytest.raises(ValueError, match=r"train.stage1_points takes three positive integers.*\(0, 1, 1\)"):
+        get_config("quick", stage1_points=(0, 1, 1))
     with pytest.raises(ValueError, match="surface must be a positive integer"):
         PointCounts(0, 1, 1)
 

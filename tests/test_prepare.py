@@ -1,6 +1,7 @@
 """The preprocessing cache: layout, ground-truth accuracy against the generator's exact surface,
-scan cleaning, resumption, settings guard and bad input."""
+scan cleaning, its body copy, resumption, settings guard and bad input."""
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -12,9 +13,15 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from autoavatar_jax.body.model import lbs
+from autoavatar_jax import files
+from autoavatar_jax.body.io import load_body_model
+from autoavatar_jax.body.model import lbs, pose_body
+from autoavatar_jax.body.uv import load_uv_layout
+from autoavatar_jax.configs import get_config
 from autoavatar_jax.data import formats, prepare
+from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.synthetic4d import SUBJECT, generate_subject
+
 from helpers import count_writes
 
 SEQUENCES = ("jumping_jacks", "chicken_wings", "one_leg_jump")
@@ -30,12 +37,17 @@ def subject(tmp_path_factory, small_body):
     generate_subject(root, frames=FRAMES, sequences=list(SEQUENCES), body=small_body, show_progress=False)
     cache = tmp_path_factory.mktemp("cache") / "cache"
     prepare.prepare_cache(root, SUBJECT, cache, show_progress=False)
-    arrays = {name: prepare.load_sequence_arrays(cache, name, mmap=False) for name in SEQUENCES}
+    arrays = {name: loaded(cache, name) for name in SEQUENCES}
     return root, cache, prepare.load_subject_body(root, SUBJECT), arrays
 
 
+def loaded(cache, name):
+    """A sequence's arrays, read into memory (a fresh Cache: no memory maps kept from before)."""
+    return {key: np.array(value) for key, value in Cache(cache).arrays(name).items()}
+
+
 def posed(body, poses):
-    return prepare.pose_body(body.model, poses)
+    return pose_body(body.model, poses)
 
 
 def files_under(folder):
@@ -49,15 +61,21 @@ def files_under(folder):
 def test_cache_layout_and_shapes(subject):
     _, cache, body, _ = subject
     n = body.model.num_vertices
-    expected = ["manifest.json", "settings.json"] + [
+    expected = ["manifest.json", "settings.json", "body/model.npz", "body/uv.npz"] + [
         f"{name}/{f}"
         for name in SEQUENCES
         for f in [f"{a}.npy" for a in prepare.ARRAY_NAMES] + ["sequence.json"]
     ]
     assert files_under(cache) == sorted(expected)
+    opened = Cache(cache)
+    assert opened.height_range == (H_MIN, H_MAX)
     for name in SEQUENCES:
-        a = prepare.load_sequence_arrays(cache, name)
+        a = opened.arrays(name)
+        assert set(a) == set(prepare.ARRAY_NAMES)
         assert all(isinstance(array, np.memmap) for array in a.values())
+        assert not any(array.flags.writeable for array in a.values())
+        # Memoised: the same memory maps again, one array at a time or all together.
+        assert opened.array(name, "heights") is a["heights"]
         shapes = {key: array.shape for key, array in a.items()}
         assert shapes["poses"] == (FRAMES, 75)
         assert shapes["heights"] == (FRAMES, n)
@@ -72,8 +90,10 @@ def test_cache_layout_and_shapes(subject):
         assert v_off[-1] == len(a["scan_vertices"]) and f_off[-1] == len(a["scan_faces"])
         assert np.all(np.diff(v_off) > 0) and np.all(np.diff(f_off) > 0)
         for t in range(FRAMES):
-            vertices, faces = prepare.simplified_scan(cache, name, t)
+            vertices, faces = opened.scan(name, t)
+            assert vertices.dtype == np.float32 and faces.dtype == np.int32
             np.testing.assert_array_equal(vertices, a["scan_vertices"][v_off[t] : v_off[t + 1]])
+            np.testing.assert_array_equal(faces, a["scan_faces"][f_off[t] : f_off[t + 1]])
             assert faces.min() == 0 and faces.max() == len(vertices) - 1
             # Unreferenced vertices were dropped.
             assert len(np.unique(faces)) == len(vertices)
@@ -87,14 +107,18 @@ def test_cache_layout_and_shapes(subject):
 
 def test_manifest(subject):
     root, cache, body, _ = subject
-    manifest = prepare.load_manifest(cache)
+    opened = Cache(cache)
+    manifest = opened.manifest
     assert manifest["subject"] == SUBJECT and manifest["gender"] == "male"
     assert manifest["data_root"] == os.path.abspath(root)
-    assert manifest["preset"] == "quick"
+    # The settings are the scan settings themselves, not a preset's name.
+    assert "preset" not in manifest
     assert manifest["settings"] == {
         "h_min": H_MIN, "h_max": H_MAX, "crop_margin_m": 0.1, "outlier_distance_m": 0.1,
         "decimation_vertices": 10000, "points": 4096,
     }  # fmt: skip
+    assert manifest["settings"] == dataclasses.asdict(prepare.ScanSettings.of(get_config("quick")))
+    assert opened.sequences == manifest["sequences"]
     model_file = formats.body_model_paths(root, "male").model
     with np.load(model_file) as f:
         digest = hashlib.sha256(f["v_template"].astype(np.float32).tobytes())
@@ -111,15 +135,18 @@ def test_manifest(subject):
     assert manifest["ray_engine"] == ("embree" if trimesh.ray.has_embree else "trimesh")
     assert manifest["split"]["extrapolation"] == [["one_leg_jump", 0, FRAMES]]
     assert manifest["split"]["interpolation"] == [["chicken_wings", FRAMES // 2, FRAMES]]
+    assert opened.split("extrapolation") == [("one_leg_jump", 0, FRAMES)]
+    assert opened.split("interpolation") == [("chicken_wings", FRAMES // 2, FRAMES)]
     with open(os.path.join(cache, "settings.json")) as f:
         settings = json.load(f)
-    for key in ("subject", "data_root", "preset", "settings", "body_model"):
+    assert set(settings) == {"subject", "data_root", "settings", "body_model"}
+    for key in settings:
         assert settings[key] == manifest[key]
 
 
 def test_split_covers_every_frame_once(subject):
     _, cache, _, _ = subject
-    manifest = prepare.load_manifest(cache)
+    manifest = Cache(cache).manifest
     cover = {name: np.zeros(info["frames"], int) for name, info in manifest["sequences"].items()}
     for ranges in manifest["split"].values():
         for name, start, stop in ranges:
@@ -197,10 +224,11 @@ def test_heights_match_the_exact_surface(subject):
 
 
 def test_flipped_scan_gives_the_same_heights(subject):
-    root, _, body, arrays = subject
+    root, cache, body, arrays = subject
     vertices, normals = posed(body, arrays["jumping_jacks"]["poses"][:1])
     scan_v, scan_f = formats.read_scan(formats.scan_path(root, SUBJECT, "jumping_jacks", 0))
-    settings = prepare.PRESETS["quick"]
+    settings = prepare.ScanSettings.of(get_config("quick"))
+    assert dataclasses.asdict(settings) == Cache(cache).manifest["settings"]
     frame = prepare.prepare_frame(scan_v, scan_f, vertices[0], normals[0], settings, 0)
     flipped = prepare.prepare_frame(scan_v, scan_f[:, ::-1], vertices[0], normals[0], settings, 0)
     difference = np.abs(frame["heights"] - flipped["heights"])
@@ -214,7 +242,7 @@ def test_surface_points_lie_on_the_scan_with_unit_outward_normals(subject):
     for name in SEQUENCES:
         vertices, normals = posed(body, arrays[name]["poses"])
         for t in (0, FRAMES - 1):
-            mesh = trimesh.Trimesh(*prepare.simplified_scan(cache, name, t), process=False)
+            mesh = trimesh.Trimesh(*Cache(cache).scan(name, t), process=False)
             points, point_normals = arrays[name]["points"][t], arrays[name]["normals"][t]
             _, distance, _ = trimesh.proximity.closest_point(mesh, points)
             assert distance.max() < 1e-5
@@ -233,12 +261,82 @@ def test_outlier_fragments_are_gone(subject):
         vertices, _ = posed(body, arrays[name]["poses"])
         for t in range(FRAMES):
             tree = cKDTree(vertices[t])
-            scan_vertices, _ = prepare.simplified_scan(cache, name, t)
+            scan_vertices, _ = Cache(cache).scan(name, t)
             assert tree.query(scan_vertices)[0].max() <= 0.1
             raw, _ = formats.read_scan(formats.scan_path(root, SUBJECT, name, t))
             raw_far += np.sum(tree.query(raw)[0] > 0.1)
     # The raw scans do carry fragments, so the check above is not vacuous.
     assert raw_far > 0
+
+
+# --- the body copy ---------------------------------------------------------------------------
+
+
+def test_cache_is_self_contained(subject, tmp_path):
+    root, cache, body, _ = subject
+    opened = Cache(cache)
+    copied = opened.body()
+    for field in ("v_template", "faces", "lbs_weights", "J_regressor", "posedirs", "shapedirs"):
+        ours, theirs = np.asarray(getattr(copied, field)), np.asarray(getattr(body.model, field))
+        assert ours.dtype == theirs.dtype, field
+        np.testing.assert_array_equal(ours, theirs, err_msg=field)
+    assert copied.parents == body.model.parents
+    layout = opened.uv_layout()
+    original = load_uv_layout(formats.body_model_paths(root, "male").uv_template, body.model.num_vertices)
+    assert layout.num_vertices == original.num_vertices == body.model.num_vertices
+    np.testing.assert_array_equal(layout.faces_uv, original.faces_uv)
+    np.testing.assert_array_equal(layout.uv_to_vertex, original.uv_to_vertex)
+    np.testing.assert_allclose(layout.verts_uv, original.verts_uv, rtol=0, atol=1e-7)
+    # A copy elsewhere reads them from its own files.
+    moved = copy_cache(cache, tmp_path / "moved")
+    np.testing.assert_array_equal(Cache(moved).body().v_template, body.model.v_template)
+    np.testing.assert_array_equal(Cache(moved).uv_layout().faces_uv, original.faces_uv)
+    # A body file that is not the one the manifest records is refused.
+    with np.load(moved / "body" / "model.npz") as f:
+        fields = {key: f[key] for key in f.files}
+    fields["v_template"] = fields["v_template"] + np.float32(0.001)
+    np.savez(moved / "body" / "model.npz", **fields)
+    with pytest.raises(ValueError, match=r"model\.npz is not the body model .*manifest\.json records"):
+        Cache(moved).body()
+
+
+def test_body_copy_has_the_subjects_betas_baked(data_copy, tmp_path, monkeypatch):
+    betas = np.zeros(16)
+    betas[:3] = [1.5, -1.0, 0.5]
+    formats.write_shape_npz(formats.shape_path(data_copy, SUBJECT), betas, "male")
+    body = prepare.load_subject_body(data_copy, SUBJECT)
+    assert body.betas_baked > 0
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    # The body is copied before any frame is computed.
+    monkeypatch.setattr(prepare, "_prepare_scan", interrupted)
+    out = tmp_path / "c"
+    with pytest.raises(KeyboardInterrupt):
+        prepare.prepare_cache(data_copy, SUBJECT, out, show_progress=False)
+    copied = load_body_model(out / "body" / "model.npz")
+    raw = load_body_model(formats.body_model_paths(data_copy, "male").model)
+    np.testing.assert_array_equal(copied.v_template, body.model.v_template)
+    # The betas made a difference, so the copy is the shaped template, not the file's.
+    assert np.abs(np.asarray(copied.v_template) - np.asarray(raw.v_template)).max() > 1e-3
+    with open(out / "settings.json") as f:
+        assert json.load(f)["body_model"]["betas_baked"] == body.betas_baked
+
+
+def test_check_model_refuses_another_height_range(subject):
+    _, cache, _, _ = subject
+    opened = Cache(cache)
+    model = get_config("quick").model
+    assert (model.h_min, model.h_max) == (H_MIN, H_MAX)
+    opened.check_model(model)
+    other = dataclasses.replace(model, h_max=0.1)
+    message = re.escape(f"[{H_MIN}, {H_MAX}]") + ".*" + re.escape(f"[{H_MIN}, 0.1]")
+    with pytest.raises(ValueError, match=message):
+        opened.check_model(other)
+    # Nor does it build a model's body context for one.
+    with pytest.raises(ValueError, match=message):
+        opened.context(other)
 
 
 # --- resumption and the settings guard --------------------------------------------------------
@@ -274,8 +372,8 @@ def test_resumes_after_an_interruption(subject, tmp_path, monkeypatch):
     frames_dir = copy / target / "frames"
     assert sorted(os.listdir(frames_dir)) == ["000000.npz", "000001.npz", "frame_numbers.json"]
     assert not (copy / "manifest.json").exists()
-    with pytest.raises(FileNotFoundError, match="not a finished preprocessing cache"):
-        prepare.load_manifest(copy)
+    with pytest.raises(FileNotFoundError, match=r"manifest\.json not found.*not a finished preprocessing cache"):
+        Cache(copy)
     # What a kill in the middle of writing leaves behind.
     (frames_dir / ".000002.npz.dead.tmp").write_bytes(b"half a file")
     (copy / target / ".heights.npy.dead.tmp").write_bytes(b"half a file")
@@ -287,18 +385,19 @@ def test_resumes_after_an_interruption(subject, tmp_path, monkeypatch):
         return real(data_root, sequence, t, *args)
 
     monkeypatch.setattr(prepare, "_prepare_scan", counted)
-    writes = count_writes(monkeypatch, prepare)
+    writes = count_writes(monkeypatch, files)
     manifest = prepare.prepare_cache(root, SUBJECT, copy, show_progress=False)
     assert calls == [(target, t) for t in range(2, FRAMES)]
-    # The finished sequences are not written again, only the interrupted one and the manifest.
-    assert {os.path.relpath(w, copy).split(os.sep)[0] for w in writes} <= {target, "manifest.json"}, writes
+    # The finished sequences and the body are not written again, only the interrupted sequence
+    # and the manifest.
+    assert {os.path.relpath(w, copy).split(os.sep)[0] for w in writes} == {target, "manifest.json"}, writes
     for name in SEQUENCES:
-        resumed = prepare.load_sequence_arrays(copy, name, mmap=False)
+        resumed = loaded(copy, name)
         for key in prepare.ARRAY_NAMES:
             np.testing.assert_array_equal(resumed[key], arrays[name][key], err_msg=f"{name} {key}")
             assert resumed[key].dtype == arrays[name][key].dtype
     assert files_under(copy) == files_under(cache)
-    original = prepare.load_manifest(cache)
+    original = Cache(cache).manifest
     for key in ("sequences", "split", "settings", "body_model"):
         assert manifest[key] == original[key]
 
@@ -326,16 +425,20 @@ def test_frames_of_other_scan_frames_are_not_reused(subject, tmp_path, monkeypat
     monkeypatch.setattr(prepare, "_prepare_scan", counted)
     prepare.prepare_cache(root, SUBJECT, copy, show_progress=False)
     assert calls == [(target, t) for t in range(FRAMES)]
-    resumed = prepare.load_sequence_arrays(copy, target)
+    resumed = loaded(copy, target)
     for key in prepare.ARRAY_NAMES:
         np.testing.assert_array_equal(resumed[key], arrays[target][key])
 
 
-def test_refuses_a_cache_made_with_other_settings(subject, tmp_path):
+def test_refuses_a_cache_made_with_other_settings(subject, tmp_path, monkeypatch):
     root, cache, _, _ = subject
     copy = copy_cache(cache, tmp_path)
-    with pytest.raises(ValueError, match=r"preset: the cache has 'quick', this run wants 'paper'"):
-        prepare.prepare_cache(root, SUBJECT, copy, preset="paper", show_progress=False)
+    with pytest.raises(ValueError, match=r"settings.points: the cache has 4096, this run wants 20000.*--force"):
+        prepare.prepare_cache(root, SUBJECT, copy, config="paper", show_progress=False)
+    # An ExperimentConfig counts by its settings too: here the model's height range.
+    higher = get_config("quick", model={"h_max": 0.1})
+    with pytest.raises(ValueError, match=r"settings.h_max: the cache has 0.08, this run wants 0.1.*--force"):
+        prepare.prepare_cache(root, SUBJECT, copy, higher, show_progress=False)
     for name, edit in (
         ("subject", lambda r: r.update(subject="50002")),
         ("body model sha256", lambda r: r["body_model"].update(sha256="0" * 64)),
@@ -351,11 +454,19 @@ def test_refuses_a_cache_made_with_other_settings(subject, tmp_path):
             prepare.prepare_cache(root, SUBJECT, edited, show_progress=False)
     # The refusals touched nothing.
     assert files_under(copy) == files_under(cache)
-    # --force starts over, and gets the same cache.
+    # --force starts over, and gets the same cache: settings first, then the body copy, the
+    # sequences, and the manifest last.
+    writes = count_writes(monkeypatch, files)
     prepare.prepare_cache(root, SUBJECT, edited, show_progress=False, force=True)
+    written = [os.path.relpath(w, edited) for w in writes]
+    body_files = [os.path.join("body", "model.npz"), os.path.join("body", "uv.npz")]
+    assert written[:3] == ["settings.json", *body_files], written
+    assert written[-1] == "manifest.json"
+    assert {w.split(os.sep)[0] for w in written[3:-1]} == set(SEQUENCES)
+    assert files_under(edited) == files_under(cache)
+    a_cache, b_cache = Cache(edited), Cache(cache)
     for name in SEQUENCES:
-        a = prepare.load_sequence_arrays(edited, name)
-        b = prepare.load_sequence_arrays(cache, name)
+        a, b = a_cache.arrays(name), b_cache.arrays(name)
         for key in prepare.ARRAY_NAMES:
             np.testing.assert_array_equal(a[key], b[key])
 
@@ -376,7 +487,7 @@ def test_unknown_subject_and_preset(subject, tmp_path):
     with pytest.raises(ValueError, match=r"unknown subject '12345'.*90001"):
         prepare.prepare_cache(root, "12345", tmp_path / "c", show_progress=False)
     with pytest.raises(ValueError, match="unknown preset 'huge'"):
-        prepare.prepare_cache(root, SUBJECT, tmp_path / "c", preset="huge", show_progress=False)
+        prepare.prepare_cache(root, SUBJECT, tmp_path / "c", config="huge", show_progress=False)
     assert not (tmp_path / "c").exists()
 
 
@@ -432,11 +543,21 @@ def test_cli_on_a_finished_cache(subject, monkeypatch, capsys):
     assert prepare.main(argv) == 0
     printed = capsys.readouterr().out
     assert all(f"{name}" in printed for name in SEQUENCES) and "ready" in printed
+    # --points overrides the preset's pool size, and so asks for another cache.
+    assert prepare.main(argv + ["--points", "100"]) == 2
+    assert "settings.points: the cache has 4096, this run wants 100" in capsys.readouterr().err
 
 
 def test_reader_errors(subject):
     _, cache, _, _ = subject
+    opened = Cache(cache)
     with pytest.raises(KeyError, match="no sequence 'hips'"):
-        prepare.load_sequence_arrays(cache, "hips")
+        opened.arrays("hips")
+    with pytest.raises(KeyError, match="no sequence 'hips'"):
+        opened.array("hips", "poses")
     with pytest.raises(IndexError, match="out of range"):
-        prepare.simplified_scan(cache, "jumping_jacks", FRAMES)
+        opened.scan("jumping_jacks", FRAMES)
+    with pytest.raises(IndexError, match="out of range"):
+        opened.scan("jumping_jacks", -1)
+    with pytest.raises(ValueError, match=r"no split 'test'; it has .*extrapolation"):
+        opened.split("test")

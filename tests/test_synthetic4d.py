@@ -8,12 +8,14 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from autoavatar_jax import files
 from autoavatar_jax.body.io import load_body_model
 from autoavatar_jax.body.model import lbs
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate
 from autoavatar_jax.data.synthetic4d import generate_subject
+
 from helpers import count_writes
 
 SEQUENCES = ["jumping_jacks", "hips"]
@@ -40,7 +42,8 @@ def test_written_in_the_dfaust_layout(subject):
     model = load_body_model(paths.model)
     registration = formats.read_registration(formats.registrations_path(root, "male"), "90001", "hips")
     assert registration.shape == (model.num_vertices, 3, FRAMES)
-    np.testing.assert_array_equal(formats.read_registration_faces(formats.registrations_path(root, "male")), model.faces)
+    faces = formats.read_registration_faces(formats.registrations_path(root, "male"))
+    np.testing.assert_array_equal(faces, model.faces)
     assert (root / "animation" / "90001_dance_poses.npz").exists()
     assert set(summary["sequences"]) == set(SEQUENCES)
 
@@ -67,7 +70,8 @@ def test_fitting_error_is_mosh_sized(subject):
     root, _ = subject
     truth = np.load(root / "truth" / "90001" / "hips.npz")
     true, fitted = truth["true_poses"], truth["fitted_poses"]
-    relative = Rotation.from_rotvec(true[:, 3:].reshape(-1, 3)).inv() * Rotation.from_rotvec(fitted[:, 3:].reshape(-1, 3))
+    relative = (Rotation.from_rotvec(true[:, 3:].reshape(-1, 3)).inv()
+                * Rotation.from_rotvec(fitted[:, 3:].reshape(-1, 3)))
     angle = np.degrees(relative.magnitude())
     assert 0.5 < np.sqrt(np.mean(angle**2)) < 3.0
     root_error = np.linalg.norm(true[:, :3] - fitted[:, :3], axis=1)
@@ -133,13 +137,14 @@ def test_deterministic_and_resumable(tmp_path, small_body, subject, monkeypatch)
     generate_subject(again, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
     for relative in ("scans/90001/hips/hips.000003.ply", "DFaust_67/90001/90001_hips_poses.npz"):
         assert (again / relative).read_bytes() == (root / relative).read_bytes()
-    writes = count_writes(monkeypatch, formats)
+    writes = count_writes(monkeypatch, files)
     generate_subject(again, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
     assert not [w for w in writes if "hips" in w], writes  # a finished sequence is not written again
     monkeypatch.undo()
     other = tmp_path / "other"
     generate_subject(other, seed=1, frames=FRAMES, sequences=["hips"], body=small_body, show_progress=False)
-    assert (other / "scans/90001/hips/hips.000003.ply").read_bytes() != (root / "scans/90001/hips/hips.000003.ply").read_bytes()
+    scan = "scans/90001/hips/hips.000003.ply"
+    assert (other / scan).read_bytes() != (root / scan).read_bytes()
     settings = json.loads((again / "truth" / "90001" / "hips.json").read_text())
     assert settings["seed"] == 0 and settings["frames"] == FRAMES
 

@@ -1,35 +1,48 @@
 import dataclasses
 import json
 import shutil
+import struct
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from autoavatar_jax import train as train_module
+from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, get_config
+from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import PointCounts, device_cache_from_arrays, sample_window, with_rollout
-from autoavatar_jax.model.autoavatar import AutoAvatar, decoder_of, encode_heights, frame_sdf
+from autoavatar_jax.model.autoavatar import AutoAvatar, encode_heights, frame_sdf, posed_frame
+from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.losses import LossWeights
+from autoavatar_jax.runs import Checkpoints, RunDir, load_run
 from autoavatar_jax.train import (
     init_state,
-    load_run,
     load_training_data,
     make_optimizer,
-    make_train_step,
-    preset_config,
     rollout_histories,
-    rollout_loss,
     train,
+    train_step,
+    window_loss,
 )
-from autoavatar_jax import train as train_module
+
 from helpers import perturbed
 
 
+def with_train(config: ExperimentConfig, **fields) -> ExperimentConfig:
+    return dataclasses.replace(config, train=dataclasses.replace(config.train, **fields))
+
+
+def with_model(config: ExperimentConfig, **fields) -> ExperimentConfig:
+    return dataclasses.replace(config, model=dataclasses.replace(config.model, **fields))
+
+
 # The tiny experiment's 'ours' configuration (tests/conftest.py), logged and checkpointed more
-# often: the update is the same program, so the two share one compilation per stage.
-TINY = preset_config(
-    "quick", method="ours", uv_resolution=16, stage1_steps=3, stage2_steps=2, stage1_points=(64, 64, 32),
-    stage2_points=(32, 32, 16), checkpoint_every=2, log_every=1,
+# often: train_step normalises those intervals away, so the two share one compilation per stage.
+TINY = get_config(
+    "quick", model=dict(uv_resolution=16),
+    train=dict(stage1_steps=3, stage2_steps=2, stage1_points=(64, 64, 32), stage2_points=(32, 32, 16),
+               checkpoint_every=2, log_every=1),
 )
 
 
@@ -38,8 +51,37 @@ def data(tiny_cache):
     return load_training_data(tiny_cache, TINY)
 
 
+@pytest.fixture(scope="module")
+def whole_run(tmp_path_factory, tiny_cache, data):
+    """TINY trained to the end in one call: (run dir, final state, how many compilations of
+    the update that added)."""
+    run = tmp_path_factory.mktemp("whole") / "run"
+    before = train_module._jitted_update._cache_size()
+    final = train(tiny_cache, run, TINY, show_progress=False, data=data)
+    return run, final, train_module._jitted_update._cache_size() - before
+
+
 def read_metrics(run):
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def read_event_scalars(run) -> dict:
+    """{tag: [(step, value), ...]} of every scalar in the run's TensorBoard event files, read
+    with TensorBoard's record framing (u64 length, u32 crc, payload, u32 crc) and
+    tensorboardX's Event proto."""
+    from tensorboardX.proto.event_pb2 import Event
+
+    scalars = {}
+    for path in sorted(run.glob("events.out.tfevents.*")):
+        content, offset = path.read_bytes(), 0
+        while offset < len(content):
+            (length,) = struct.unpack_from("<Q", content, offset)
+            event = Event.FromString(content[offset + 12 : offset + 12 + length])
+            offset += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((int(event.step), float(value.simple_value)))
+        assert offset == len(content), f"{path} ends inside a record"
+    return scalars
 
 
 def committed(*trees):
@@ -47,33 +89,96 @@ def committed(*trees):
 
 
 def test_presets_and_bad_configs():
-    paper = preset_config("paper")
-    assert paper.uv_resolution == 256 and paper.stage1_steps == 90000 and paper.stage2_steps == 7500
-    assert paper.stage1_points == (10000, 10000, 2000) and paper.stage2_points == (1000, 1000, 500)
-    assert (paper.learning_rate, paper.finetune_learning_rate, paper.rollout) == (1e-4, 1e-5, 2)
-    assert not paper.body_prior
+    paper = get_config("paper")
+    assert paper.preset == "paper" and paper.model.uv_resolution == 256
+    assert paper.train.stage1_steps == 90000 and paper.train.stage2_steps == 7500 and paper.train.total_steps == 97500
+    assert paper.train.stage1_points == (10000, 10000, 2000) and paper.train.stage2_points == (1000, 1000, 500)
+    assert (paper.train.learning_rate, paper.train.finetune_learning_rate, paper.train.rollout) == (1e-4, 1e-5, 2)
+    assert not paper.model.body_prior
+    quick = get_config()
+    assert quick.preset == "quick" and quick.model.body_prior
+    assert (quick.model.neighbours, quick.model.decoder_hidden) == (8, 64)
+    assert (TINY.model.method, TINY.model.uv_resolution, TINY.train.total_steps) == ("ours", 16, 5)
+
+    # A field only one section has may be given by name; None leaves the preset's value.
+    by_name = get_config("quick", method="pose", stage1_steps=3, uv_resolution=None)
+    assert by_name == get_config("quick", model=dict(method="pose"), train=dict(stage1_steps=3))
+    assert by_name.model.uv_resolution == quick.model.uv_resolution
+    assert quick.with_method("pose") == get_config("quick", method="pose")
+    seeded = get_config(train=dict(seed=1))
+    assert (seeded.train.seed, seeded.evaluation.seed) == (1, 0)
+    with pytest.raises(ValueError, match="'seed' is a field of train and evaluation"):
+        get_config(seed=1)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        TINY.train.stage1_steps = 4
+
+    # The whole tree goes through its JSON record and back (tuples, loss weights included).
+    weighted = with_train(TINY, loss_weights=LossWeights(surface=2.0))
+    assert config_from_json(json.loads(json.dumps(weighted.to_json()))) == weighted
+
     with pytest.raises(ValueError, match="unknown preset 'fast'"):
-        preset_config("fast")
+        get_config("fast")
     with pytest.raises(ValueError, match="unknown method"):
-        preset_config("quick", method="snarf")
+        get_config("quick", method="snarf")
+    with pytest.raises(ValueError, match="unknown method"):
+        TINY.with_method("snarf")
     with pytest.raises(ValueError, match="multiple of 16"):
-        preset_config("quick", uv_resolution=40)
+        get_config("quick", uv_resolution=40)
+    with pytest.raises(ValueError, match="model has no field width"):
+        get_config("quick", model=dict(width=3))
+    with pytest.raises(ValueError, match="no configuration field 'widht'"):
+        get_config("quick", widht=3)
+    for counts in ((64, 64), (64, 0, 32), (64, 64.0, 32), (64, True, 32)):
+        with pytest.raises(ValueError, match="three positive integers"):
+            get_config("quick", stage1_points=counts)
+    with pytest.raises(ValueError, match="stage2_points"):
+        TrainConfig(stage2_points=(1, 2, -3))
+    with pytest.raises(ValueError, match="rollout must be >= 1"):
+        get_config("quick", rollout=0)
 
 
-def test_steps_trace_once_and_resume_reproduces_the_run(tmp_path, tiny_cache, data):
-    whole = tmp_path / "whole"
-    final = train(tiny_cache, whole, TINY, show_progress=False, data=data)
+def test_training_data_per_stage(tiny_cache, data):
+    """One set of device arrays, windows of one target frame for stage 1 and train.rollout for
+    stage 2; a Cache or its directory."""
+    assert isinstance(data.cache, Cache) and data.cache.path == Cache(tiny_cache).path
+    first, second = data.stages[1], data.stages[2]
+    assert (first.history, first.rollout, second.history, second.rollout) == (3, 1, 3, TINY.train.rollout)
+    assert second.heights is first.heights and second.points is first.points
+    assert first.heights.shape[1] == data.context.body.num_vertices
+    starts, longer = np.asarray(first.window_starts), np.asarray(second.window_starts)
+    assert set(longer) < set(starts) and len(starts) - len(longer) == len(first.ranges)
+    again = load_training_data(Cache(tiny_cache), TINY)
+    np.testing.assert_array_equal(again.stages[2].window_starts, second.window_starts)
+
+
+def test_steps_trace_once_and_resume_reproduces_the_run(tmp_path, tiny_cache, data, whole_run):
+    whole, final, compiled = whole_run
     assert int(final.step) == 5
-    for stage in (1, 2):
-        assert make_train_step(TINY, stage)._cache_size() == 1  # no retracing across steps or runs
+    # One compilation per stage at most (none when the tiny experiment made them already): no
+    # retracing across steps.
+    assert compiled <= 2
+    size = train_module._jitted_update._cache_size()
     reference = read_metrics(whole)
     assert [m["step"] for m in reference] == [1, 2, 3, 4, 5]
     assert [m["stage"] for m in reference] == [1, 1, 1, 2, 2]
-    assert all({"loss", "surface", "normal", "eikonal", "off_surface"} <= m.keys() for m in reference)
+    keys = {"loss", "surface", "normal", "eikonal", "off_surface", "finite", "nonfinite_total", "seconds",
+            "steps_per_second"}
+    assert all(keys <= m.keys() for m in reference)
+    assert all(m["steps_per_second"] > 0 for m in reference)
+    assert [m["seconds"] for m in reference] == sorted(m["seconds"] for m in reference)
+
+    # RUN/config.json: the whole configuration, the cache and its body.
+    record = json.loads((whole / "config.json").read_text())
+    cache = Cache(tiny_cache)
+    assert record == {"config": TINY.to_json(), "cache": str(cache.path), "body_sha256": cache.body_sha256}
+    assert RunDir(whole).config() == TINY == config_from_json(record["config"])
 
     # Killed right after the checkpoint at step 2: the step-3 checkpoint never made it.
     part = tmp_path / "part"
     train(tiny_cache, part, TINY, show_progress=False, data=data, max_steps=2)
+    with pytest.raises(ValueError, match="last checkpoint is at step 2 of 5"):
+        load_run(part)
+    assert load_run(part, finished=False)[1] == TINY
     train(tiny_cache, part, TINY, resume=True, show_progress=False, data=data, max_steps=1)
     shutil.rmtree(part / "checkpoints" / "3")
     resumed = train(tiny_cache, part, TINY, resume=True, show_progress=False, data=data)
@@ -82,55 +187,107 @@ def test_steps_trace_once_and_resume_reproduces_the_run(tmp_path, tiny_cache, da
     np.testing.assert_allclose([m["loss"] for m in again], [m["loss"] for m in reference], rtol=1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(resumed.params), jax.tree_util.tree_leaves(final.params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    # Neither the later runs nor a configuration differing only in stage 2's length, logging,
+    # checkpointing and seed compile the update again.
+    other = with_train(TINY, stage2_steps=9, checkpoint_every=5, log_every=3, seed=4)
+    state, cache_1, cache_2, context = committed(init_state(other, data.context), data.stages[1], data.stages[2],
+                                                 data.context)
+    state, _ = train_step(other, 1)(state, cache_1, context)
+    train_step(other, 2)(state, cache_2, context)
+    assert train_module._jitted_update._cache_size() == size
 
     # load_run gives back the trained parameters, not a fresh initialisation.
-    config, params, _ = load_run(whole)
-    assert config == TINY
+    avatar, config = load_run(whole)
+    assert config == TINY and isinstance(avatar, Avatar) and avatar.config == TINY.model
     fresh = init_state(TINY, data.context).params
     moved = 0
-    for got, want, start in zip(*(jax.tree_util.tree_leaves(t) for t in (params, final.params, fresh))):
+    for got, want, start in zip(*(jax.tree_util.tree_leaves(t) for t in (avatar.params, final.params, fresh))):
         np.testing.assert_array_equal(got, want)
         moved += not np.array_equal(got, start)
     assert moved == len(jax.tree_util.tree_leaves(fresh))
+
+
+def test_tensorboard_events_hold_the_logged_scalars(whole_run):
+    """With tensorboardX installed and tensorboard left at None, the run directory holds event
+    files with every metrics line's scalars (tensorboard=False writes none: see
+    test_refuses_another_configuration)."""
+    pytest.importorskip("tensorboardX")
+    whole, _, _ = whole_run
+    files = list(whole.glob("events.out.tfevents.*"))
+    assert files and all(f.stat().st_size > 0 for f in files)
+    scalars = read_event_scalars(whole)
+    metrics = read_metrics(whole)
+    assert [step for step, _ in scalars["train/loss"]] == [m["step"] for m in metrics]
+    np.testing.assert_allclose([v for _, v in scalars["train/loss"]], [m["loss"] for m in metrics], rtol=1e-6)
+    assert [v for _, v in scalars["train/stage"]] == [1, 1, 1, 2, 2]
+    assert all(v > 0 for _, v in scalars["train/steps_per_second"])
+    assert {"train/surface", "train/normal", "train/eikonal", "train/off_surface"} <= scalars.keys()
+
+
+def test_a_checkpoint_refuses_another_model(whole_run, data):
+    """A checkpoint of the 'ours' run restored into the state of another model configuration
+    is refused, naming the first key that differs; the run's own configuration restores it."""
+    whole, final, _ = whole_run
+    shape_of = lambda config: jax.eval_shape(lambda: init_state(config, data.context))  # noqa: E731
+    with Checkpoints(whole) as checkpoints:
+        assert checkpoints.latest_step() == 5
+        with pytest.raises(ValueError, match=r"key params\.params\.decoder\.\S+ has shape \(\d+,?.*\), the "
+                                             r"configuration's model \("):
+            checkpoints.restore(shape_of(with_model(TINY, decoder_hidden=32)))
+        # 'pose' has no derivative compressor.
+        with pytest.raises(ValueError, match=r"unexpected key \S*params\.derivative_compressor\."):
+            checkpoints.restore(shape_of(TINY.with_method("pose")))
+        restored = checkpoints.restore(shape_of(TINY))
+    assert int(restored.step) == 5
+    for got, want in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(final)):
+        np.testing.assert_array_equal(got, want)
 
 
 def test_the_learning_rate_drops_at_the_stage_switch(data):
     """Adam's first update moves each parameter by the learning rate (its sign, scaled); with a
     constant gradient every update does. So the schedule is read off the update sizes: the
     stage 1 rate for the first stage1_steps updates, the fine-tuning rate after."""
-    config = dataclasses.replace(TINY, learning_rate=1e-3, finetune_learning_rate=1e-6)
-    optimizer = make_optimizer(config)
+    config = with_train(TINY, learning_rate=1e-3, finetune_learning_rate=1e-6)
+    optimizer = make_optimizer(config.train)
     params = {"w": jnp.ones(3)}
     gradient = {"w": jnp.array([0.5, -2.0, 1e-3])}
     state = optimizer.init(params)
     sizes = []
-    for _ in range(config.stage1_steps + 2):
+    for _ in range(config.train.stage1_steps + 2):
         updates, state = optimizer.update(gradient, state, params)
         sizes.append(np.abs(np.asarray(updates["w"])))
     np.testing.assert_allclose(sizes, [[1e-3] * 3] * 3 + [[1e-6] * 3] * 2, rtol=1e-4)
 
     # And the training step uses that optimiser: TINY's rates are 1e-4 then 1e-5.
-    state, caches, context = committed(init_state(TINY, data.context), data.caches, data.context)
+    rate = TINY.train.learning_rate
+    state, stages, context = committed(init_state(TINY, data.context), data.stages, data.context)
     changes = []
-    for step in range(TINY.stage1_steps + 1):
-        stage = 1 if step < TINY.stage1_steps else 2
+    for step in range(TINY.train.stage1_steps + 1):
+        stage = 1 if step < TINY.train.stage1_steps else 2
         before = jax.tree_util.tree_map(np.asarray, state.params)  # the step donates its input
-        state, _ = make_train_step(TINY, stage)(state, caches[stage], context)
-        after = jax.tree_util.tree_leaves(state.params)
-        changes.append(max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip(after, jax.tree_util.tree_leaves(before))))
-    np.testing.assert_allclose(changes[0], TINY.learning_rate, rtol=1e-3)
-    assert all(c < 3.0 * TINY.learning_rate for c in changes[1:3])
+        state, _ = train_step(TINY, stage)(state, stages[stage], context)
+        after = zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(before))
+        changes.append(max(float(np.abs(np.asarray(a) - b).max()) for a, b in after))
+    np.testing.assert_allclose(changes[0], rate, rtol=1e-3)
+    assert all(c < 3.0 * rate for c in changes[1:3])
     # Adam's step after the switch is at most a few times the fine-tuning rate.
-    assert changes[3] < 0.4 * TINY.learning_rate, changes
+    assert changes[3] < 0.4 * rate, changes
 
 
 def test_refuses_another_configuration(tmp_path, tiny_cache, data):
     run = tmp_path / "run"
-    train(tiny_cache, run, TINY, show_progress=False, data=data, max_steps=1)
+    train(tiny_cache, run, TINY, show_progress=False, data=data, max_steps=1, tensorboard=False)
+    assert not list(run.glob("events.out.tfevents.*"))  # tensorboard=False writes no events
     with pytest.raises(ValueError, match="pass --resume"):
         train(tiny_cache, run, TINY, show_progress=False, data=data)
-    with pytest.raises(ValueError, match="method: run has 'ours', this call 'pose'"):
-        train(tiny_cache, run, dataclasses.replace(TINY, method="pose"), resume=True, show_progress=False)
+    with pytest.raises(ValueError, match="model.method: 'ours' there, 'pose' now"):
+        train(tiny_cache, run, TINY.with_method("pose"), resume=True, show_progress=False)
+    with pytest.raises(ValueError, match="train.seed: 0 there, 1 now"):
+        train(tiny_cache, run, with_train(TINY, seed=1), resume=True, show_progress=False, data=data)
+    assert RunDir(run).config() == TINY  # the refused calls left the record alone
+    (run / "config.json").unlink()
+    with pytest.raises(ValueError, match="holds checkpoints but no config.json"):
+        train(tiny_cache, run, TINY, show_progress=False, data=data)
 
 
 def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsys):
@@ -140,7 +297,7 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
         step, nonfinite = 7, 0
 
     def record(cache, out, config, **kwargs):
-        seen["config"] = config
+        seen.update(cache=cache, out=out, config=config, **kwargs)
         return Finished()
 
     monkeypatch.setattr(train_module, "train", record)
@@ -149,17 +306,34 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
             "--uv-resolution", "32", "--differentiable-rollout", "--quiet"]
     assert train_module.main(argv) == 0
     config = seen["config"]
-    assert config.loss_weights == dataclasses.replace(LossWeights(), surface=7.5)
-    assert (config.method, config.learning_rate, config.finetune_learning_rate) == ("pose", 3e-4, 2e-6)
-    assert (config.stage1_steps, config.seed, config.uv_resolution, config.differentiable_rollout) == (5, 3, 32, True)
+    assert isinstance(config, ExperimentConfig) and config.preset == "quick"
+    assert config.train.loss_weights == dataclasses.replace(LossWeights(), surface=7.5)
+    assert config.model.method == "pose"
+    assert (config.train.learning_rate, config.train.finetune_learning_rate) == (3e-4, 2e-6)
+    assert (config.train.stage1_steps, config.train.seed, config.model.uv_resolution) == (5, 3, 32)
+    assert config.train.differentiable_rollout and config.evaluation.seed == 0
+    # Everything not given is the preset's.
+    assert config == get_config("quick", model=dict(method="pose", uv_resolution=32), train=dict(
+        stage1_steps=5, seed=3, learning_rate=3e-4, finetune_learning_rate=2e-6, differentiable_rollout=True,
+        loss_weights=LossWeights(surface=7.5)))
+    assert (seen["cache"], seen["out"]) == (tmp_path, tmp_path / "run")
+    assert not seen["resume"] and not seen["show_progress"]
+    assert seen["tensorboard"] is None  # tensorboardX decides
     assert "trained pose to step 7" in capsys.readouterr().out
+
+    assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--tensorboard",
+                              "--resume", "--preset", "paper"]) == 0
+    assert seen["tensorboard"] is True and seen["resume"] and seen["show_progress"]
+    assert seen["config"] == get_config("paper")
+    assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "snarf"]) == 2
+    assert "error: unknown method 'snarf'" in capsys.readouterr().err
 
 
 def test_non_finite_steps_are_skipped(data):
-    fresh, cache, context = committed(init_state(TINY, data.context), data.caches[1], data.context)
+    fresh, cache, context = committed(init_state(TINY, data.context), data.stages[1], data.context)
     poisoned = dataclasses.replace(cache, points=jnp.full_like(cache.points, jnp.nan))
     expected = jax.tree_util.tree_map(np.asarray, fresh.params)
-    after, metrics = make_train_step(TINY, 1)(fresh, poisoned, context)
+    after, metrics = train_step(TINY, 1)(fresh, poisoned, context)
     assert not bool(metrics["finite"]) and int(after.nonfinite) == 1 and int(after.step) == 1
     for a, b in zip(jax.tree_util.tree_leaves(after.params), jax.tree_util.tree_leaves(expected)):
         np.testing.assert_array_equal(a, b)
@@ -168,37 +342,47 @@ def test_non_finite_steps_are_skipped(data):
 @pytest.fixture(scope="module")
 def rollout_setup(data):
     """A live 'ours' (every weight perturbed) and one stage-2 window of three rollout steps."""
-    config = dataclasses.replace(TINY, rollout=3)
+    config = with_train(TINY, rollout=3)
     params = perturbed(init_state(config, data.context).params, 5, 1e-3)
-    window = sample_window(jax.random.key(0), with_rollout(data.caches[1], 3), PointCounts(64, 64, 32))
+    window = sample_window(jax.random.key(0), with_rollout(data.stages[1], 3), PointCounts(64, 64, 32))
     return config, params, window
 
 
 def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, rollout_setup):
     """The detached rollout (a forward scan for the histories, then side-by-side losses) gives
-    the loss of the differentiable scan, and step 1 reads step 0's prediction, re-encoded."""
+    the loss of the differentiable scan, and each step reads the previous step's prediction,
+    re-encoded: checked against predictions made by hand from the network's encode and decode,
+    without `Avatar` or `rollout`."""
     config, params, window = rollout_setup
-    context = data.context
-    scanned_config = dataclasses.replace(config, differentiable_rollout=True)
+    context, model = data.context, config.model
+    scanned_config = dataclasses.replace(config.train, differentiable_rollout=True)
 
     @jax.jit
     def run(params):
-        histories = rollout_histories(params, context, window, config, 3)
-        detached, _ = rollout_loss(params, context, window, config, 3)
-        scanned, _ = rollout_loss(params, context, window, scanned_config, 3)
-        # Step 0 by hand: ground-truth history, poses 0-3, the prediction re-encoded.
-        model_config = config.model_config()
-        net = AutoAvatar(model_config)
-        features = net.apply(params, context, window.heights[-3:], window.poses[:4], method=AutoAvatar.encode)
-        sdf = frame_sdf(decoder_of(net, params), context, features, window.poses[3], model_config)
-        return histories, detached, scanned, encode_heights(context, sdf, window.poses[3], model_config)
+        histories = rollout_histories(Avatar(params, context, model), window, 3)
+        detached, _ = window_loss(params, context, window, model, config.train, 3)
+        scanned, _ = window_loss(params, context, window, model, scanned_config, 3)
+        net = AutoAvatar(model)
+        decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
 
-    histories, detached, scanned, by_hand = run(params)
+        def predicted_heights(heights, poses):
+            features = net.apply(params, context, heights, poses, method=AutoAvatar.encode)
+            frame = posed_frame(context, poses[-1], features)
+            sdf = lambda points: frame_sdf(decode, frame, points, model.neighbours)  # noqa: E731
+            return encode_heights(sdf, frame.vertices, frame.normals, model)
+
+        # Step 0: ground-truth history, poses 0-3; step 1: step 1's history, poses 1-4.
+        first = predicted_heights(window.heights[-3:], window.poses[:4])
+        second = predicted_heights(histories[1], window.poses[1:5])
+        return histories, detached, scanned, first, second
+
+    histories, detached, scanned, first, second = run(params)
     assert histories.shape == (3, 3, context.body.num_vertices)
     np.testing.assert_array_equal(histories[0], window.heights)
     np.testing.assert_array_equal(histories[1, :2], window.heights[1:])
-    np.testing.assert_allclose(histories[1, 2], by_hand, atol=5e-5)
+    np.testing.assert_allclose(histories[1, 2], first, atol=5e-5)
     np.testing.assert_array_equal(histories[2, :2], histories[1, 1:])
+    np.testing.assert_allclose(histories[2, 2], second, atol=5e-5)
     assert float(jnp.abs(histories[1, 2] - window.target_heights[0]).max()) > 1e-3
     np.testing.assert_allclose(detached, scanned, rtol=1e-5)
 
@@ -212,22 +396,23 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
     smooth crossing per line, so the loss is smooth at the finite difference's scale (with
     random weights a line can switch between crossings within it)."""
     config, _, window = rollout_setup
-    config = dataclasses.replace(config, rollout=2, differentiable_rollout=True)
-    context = data.context
+    config = with_train(config, rollout=2, differentiable_rollout=True)
+    context, model = data.context, config.model
+    detached_config = dataclasses.replace(config.train, differentiable_rollout=False)
     params = init_state(config, context).params
-    loss = lambda p, c: rollout_loss(p, context, window, c, 2)[0]  # noqa: E731
+    loss = lambda p, t: window_loss(p, context, window, model, t, 2)[0]  # noqa: E731
     leaves = jax.tree_util.tree_leaves
     dot = lambda a, b: sum(jnp.vdot(x, y) for x, y in zip(leaves(a), leaves(b)))  # noqa: E731
 
     @jax.jit
     def directional(params):
-        differentiable = jax.grad(loss)(params, config)
-        detached = jax.grad(loss)(params, dataclasses.replace(config, differentiable_rollout=False))
+        differentiable = jax.grad(loss)(params, config.train)
+        detached = jax.grad(loss)(params, detached_config)
         through = jax.tree_util.tree_map(jnp.subtract, differentiable, detached)
         direction = jax.tree_util.tree_map(lambda g: g / jnp.sqrt(dot(through, through)), through)
         eps = 1e-4
         shifted = lambda s: jax.tree_util.tree_map(lambda p, d: p + s * d, params, direction)  # noqa: E731
-        finite = (loss(shifted(eps), config) - loss(shifted(-eps), config)) / (2 * eps)
+        finite = (loss(shifted(eps), config.train) - loss(shifted(-eps), config.train)) / (2 * eps)
         return dot(differentiable, direction), dot(detached, direction), finite
 
     differentiable, detached, finite = (float(v) for v in directional(params))
@@ -243,13 +428,11 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
     by zeroing them. The loss is the weighted sum
     of its terms, with non-default weights. At 5e-4 and at 1e-4 the features instead settle
     into per-channel constants at tanh's bounds and the loss stalls near 6 mm."""
-    from autoavatar_jax.data.prepare import load_sequence_arrays
-
     weights = LossWeights(surface=2.0, normal=0.5, eikonal=0.5, off_surface=0.2)
-    config = dataclasses.replace(
+    config = with_train(
         TINY, stage1_steps=300, stage2_steps=0, learning_rate=3e-4, stage1_points=(256, 256, 64), loss_weights=weights
     )
-    arrays = {k: np.asarray(v) for k, v in load_sequence_arrays(tiny_cache, "jumping_jacks").items()}
+    arrays = {k: np.asarray(v) for k, v in Cache(tiny_cache).arrays("jumping_jacks").items()}
     vertices = np.asarray(data.context.body.v_template)
     shift = 0.025 + 0.01 * np.sin(4.0 * vertices[:, 1])
     arrays["heights"] = arrays["heights"] + shift.astype(np.float32)
@@ -258,13 +441,17 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
     assert cache.window_starts.shape == (2,)
     state, context, cache = committed(init_state(config, data.context), data.context, cache)
     initial = jax.tree_util.tree_map(np.asarray, state.params)  # the step donates its input
-    step = make_train_step(config, 1)
+    step = train_step(config, 1)
+    compiled = train_module._jitted_update._cache_size()
     surface = []
-    for _ in range(config.stage1_steps):
+    for _ in range(config.train.stage1_steps):
         state, metrics = step(state, cache, context)
         surface.append(float(metrics["surface"]))
         terms = {k: float(metrics[k]) for k in ("surface", "normal", "eikonal", "off_surface")}
-    np.testing.assert_allclose(float(metrics["loss"]), sum(getattr(weights, k) * v for k, v in terms.items()), rtol=1e-5)
+    # Another learning rate and point counts are another program, compiled once for 300 steps.
+    assert train_module._jitted_update._cache_size() == compiled + 1
+    weighted = sum(getattr(weights, k) * v for k, v in terms.items())
+    np.testing.assert_allclose(float(metrics["loss"]), weighted, rtol=1e-5)
     assert surface[0] > 0.015
     assert np.mean(surface[-10:]) < 0.1 * surface[0], (surface[0], surface[-10:])
     for module in ("unet", "pose_compressor", "derivative_compressor"):
@@ -276,6 +463,6 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
     silenced = jax.tree_util.tree_map(lambda x: x, state.params)
     silenced["params"]["unet"]["out_conv"] = jax.tree_util.tree_map(jnp.zeros_like, out_conv)
     window = sample_window(jax.random.key(1), cache, PointCounts(256, 256, 64))
-    surface_of = jax.jit(lambda p: rollout_loss(p, context, window, config, 1)[1]["surface"])
+    surface_of = jax.jit(lambda p: window_loss(p, context, window, config.model, config.train, 1)[1]["surface"])
     trained, without_features = float(surface_of(state.params)), float(surface_of(silenced))
     assert without_features > 3.0 * trained, (trained, without_features)

@@ -354,5 +354,5 @@ def test_unet_values_match_an_independent_forward(tiny):
     y = np.asarray(jax.jit(model.apply)(random, x))[0]
     as_numpy = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), random)["params"]
     expected = _numpy_unet(as_numpy, np.asarray(x[0], np.float64))
-    assert 0.05 < np.std(expected) and np.median(np.abs(expected)) < 0.8  # neither flat nor saturated
+    assert np.std(expected) > 0.05 and np.median(np.abs(expected)) < 0.8  # neither flat nor saturated
     np.testing.assert_allclose(y, expected, atol=1e-5)

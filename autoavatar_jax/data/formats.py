@@ -384,11 +384,10 @@ def write_registrations(path, registrations: Mapping[str, np.ndarray], faces) ->
                 f"{path}: registration '{key}' must have shape (N,3,T), got {array.shape}"
             )
         arrays[key] = array if array.dtype.kind == "f" else array.astype(np.float64)
-    with files.atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            for key, array in arrays.items():
-                f.create_dataset(key, data=array)
-            f.create_dataset("faces", data=faces.astype(np.int64))
+    with files.atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for key, array in arrays.items():
+            f.create_dataset(key, data=array)
+        f.create_dataset("faces", data=faces.astype(np.int64))
 
 
 def _open_registrations(path) -> h5py.File:

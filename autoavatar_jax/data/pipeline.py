@@ -258,7 +258,8 @@ def sample_window(key, cache: DeviceCache, counts: PointCounts) -> Window:
     pool point twice (hence counts.surface and counts.perturbed must not exceed the pool size P).
     The box is the bounding box of the frame's whole pool +- counts.margin: the body model is not
     at hand here, and the pool spans the scan, which preprocessing already cropped to the SMPL
-    box +- 0.1 m, so it stands in for REFERENCE's SMPL bounds +- 0.1 m. Perturbed points are
+    box +- 0.1 m, so it stands in for the original implementation's SMPL bounds +- 0.1 m
+    (docs/architecture.md, "What the paper leaves out"). Perturbed points are
     surface points + N(0, counts.sigma) per coordinate, clipped to the box; uniform points are
     uniform in the box.
     """
@@ -268,7 +269,7 @@ def sample_window(key, cache: DeviceCache, counts: PointCounts) -> Window:
             raise ValueError(
                 f"counts.{name} = {getattr(counts, name)} exceeds the {pool} points per frame of "
                 "the cache's pools (subsets are drawn without replacement); prepare the cache "
-                "with more points_per_frame or use smaller counts"
+                "with more points (data.points, --points) or use smaller counts"
             )
     history, rollout = cache.history, cache.rollout
     k_start, k_surface, k_base, k_noise, k_uniform = jax.random.split(key, 5)

@@ -45,9 +45,9 @@ import autoavatar_jax
 from autoavatar_jax import files
 from autoavatar_jax.body.io import bake_betas, load_body_model, save_body_model
 from autoavatar_jax.body.model import BodyModel, pose_body
-from autoavatar_jax.data import formats
 from autoavatar_jax.body.uv import load_uv_layout, save_uv_layout
 from autoavatar_jax.configs import PRESETS, ExperimentConfig, get_config
+from autoavatar_jax.data import formats
 from autoavatar_jax.data.cache import (
     ARRAY_NAMES,
     BODY_MODEL,
@@ -609,7 +609,13 @@ def prepare_cache(
         "versions": _versions(),
         "seconds_this_run": round(time.perf_counter() - started, 2),
     }
-    _write_json(os.path.join(out, MANIFEST), manifest)
+    path = os.path.join(out, MANIFEST)
+    if os.path.isfile(path):
+        # A cache that was complete already keeps its manifest (and when it was made).
+        recorded = _read_json(path)
+        if all(recorded.get(k) == v for k, v in manifest.items() if k not in ("seconds_this_run", "versions")):
+            return recorded
+    _write_json(path, manifest)
     return manifest
 
 

@@ -47,8 +47,10 @@ def default_regions() -> tuple[Region, ...]:
         regions += [
             Region(f"{side}_chest", (s * 0.08, 0.14, 0.10), 0.09, "spine3", 3.6, 0.2, ("spine3", "spine2")),
             Region(f"{side}_buttock", (s * 0.075, -0.30, -0.11), 0.10, "pelvis", 3.2, 0.2, ("pelvis", f"{side}_hip")),
-            Region(f"{side}_thigh", (s * 0.10, -0.48, 0.0), 0.13, f"{side}_hip", 4.5, 0.25, (f"{side}_hip",), (1.0, 1.6, 1.0)),
-            Region(f"{side}_upper_arm", (s * 0.31, 0.22, -0.03), 0.12, f"{side}_shoulder", 5.0, 0.3, (f"{side}_shoulder",), (1.6, 1.0, 1.0)),
+            Region(f"{side}_thigh", (s * 0.10, -0.48, 0.0), 0.13, f"{side}_hip", 4.5, 0.25, (f"{side}_hip",),
+                   (1.0, 1.6, 1.0)),
+            Region(f"{side}_upper_arm", (s * 0.31, 0.22, -0.03), 0.12, f"{side}_shoulder", 5.0, 0.3,
+                   (f"{side}_shoulder",), (1.6, 1.0, 1.0)),
         ]
     return tuple(regions)
 
@@ -134,7 +136,7 @@ def static_offsets(model: BodyModel, poses, regions, weights) -> np.ndarray:
     names = [r.name for r in regions]
     bulge = np.zeros((len(poses), len(regions)))
     bulge[:, names.index("belly")] = 0.012 * np.clip(rotation[:, J["spine1"], 0] + rotation[:, J["spine2"], 0], 0, None)
-    for side, s in (("left", 1.0), ("right", -1.0)):
+    for side in ("left", "right"):
         bulge[:, names.index(f"{side}_thigh")] = 0.006 * np.clip(-rotation[:, J[f"{side}_hip"], 0], 0, None)
         elbow = np.linalg.norm(rotation[:, J[f"{side}_elbow"]], axis=-1)
         bulge[:, names.index(f"{side}_upper_arm")] = 0.005 * elbow
@@ -164,7 +166,9 @@ def _frames(model, poses):
 
 @jax.jit
 def _deformed(model, poses, offsets):
-    shaped = jax.vmap(lambda pose, offset: lbs(dataclasses.replace(model, v_template=model.v_template + offset), pose).vertices)
+    shaped = jax.vmap(
+        lambda pose, offset: lbs(dataclasses.replace(model, v_template=model.v_template + offset), pose).vertices
+    )
     return shaped(poses, offsets)
 
 

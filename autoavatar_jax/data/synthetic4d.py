@@ -248,7 +248,8 @@ def generate_subject(
     for name in UNSEEN_MOTIONS:
         poses = motion(name, min(frames, DEFAULT_LENGTHS[name]) if frames else None)
         poses156, trans = formats.smpl_to_amass_poses(poses, np.asarray(model.rest_joints())[0])
-        formats.write_amass_npz(out / "animation" / f"{SUBJECT}_{name}_poses.npz", poses156, trans, np.zeros(16), GENDER, FPS)
+        formats.write_amass_npz(out / "animation" / f"{SUBJECT}_{name}_poses.npz", poses156, trans, np.zeros(16),
+                                GENDER, FPS)
 
     stats, registrations = {}, {}
     for name in names:
@@ -264,7 +265,9 @@ def generate_subject(
 
 def _finished(truth_dir: Path, name: str, settings_record: dict) -> bool:
     marker = truth_dir / f"{name}.json"
-    return marker.exists() and (truth_dir / f"{name}.npz").exists() and json.loads(marker.read_text()) == settings_record
+    if not (marker.exists() and (truth_dir / f"{name}.npz").exists()):
+        return False
+    return json.loads(marker.read_text()) == settings_record
 
 
 def main(argv=None) -> int:
@@ -284,7 +287,8 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for name, s in summary["sequences"].items():
-        print(f"{name:22s} {s['frames']:4d} frames  soft tissue peak {s['dynamic_peak_mm']:5.1f} mm  rms {s['dynamic_rms_mm']:4.1f} mm")
+        print(f"{name:22s} {s['frames']:4d} frames  soft tissue peak {s['dynamic_peak_mm']:5.1f} mm  "
+              f"rms {s['dynamic_rms_mm']:4.1f} mm")
     print(f"wrote {args.out} in {summary['seconds']} s")
     return 0
 

@@ -75,7 +75,8 @@ class ModelConfig:
             raise ValueError(f"unknown method {self.method!r}; valid methods: {', '.join(METHODS)}")
         if self.uv_resolution % 16 or self.uv_resolution < 16:
             raise ValueError(
-                f"uv_resolution must be a positive multiple of 16 (the UNet halves it 4 times), got {self.uv_resolution}"
+                "uv_resolution must be a positive multiple of 16 (the UNet halves it 4 times), "
+                f"got {self.uv_resolution}"
             )
         if self.history < 2:
             raise ValueError(f"history must be at least 2 frames, got {self.history}")

@@ -5,9 +5,9 @@ MLP pools them with learned soft weights into one signed distance.
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 NUM_FREQUENCIES = 4
 KNN_CHUNK = 4096

@@ -1,10 +1,10 @@
 """UV-space UNet and pose compressors of AutoAvatar (flax.linen, NHWC / channels last).
 
-Paper configuration (``../shared/REFERENCE.md``, "Network"): UV maps of 256x256, T = 3 history
-frames. The pose feature map (92 ch) and each of the 3 pose-derivative maps (98 ch, one shared
-compressor) are compressed to 32 channels by :class:`PoseCompressor` (a :class:`Block` with 1x1
-kernels); with the 3 height channels the UNet input has ``3 + 4 * 32 = 131`` channels and the
-UNet produces a 64-channel feature map in (-1, 1).
+Paper configuration (Sec. 3.4; the layer sizes in docs/architecture.md, "What the paper leaves
+out"): UV maps of 256x256, T = 3 history frames. The pose feature map (92 ch) and each of the 3
+pose-derivative maps (98 ch, one shared compressor) are compressed to 32 channels by
+:class:`PoseCompressor` (a :class:`Block` with 1x1 kernels); with the 3 height channels the UNet
+input has ``3 + 4 * 32 = 131`` channels and the UNet produces a 64-channel feature map in (-1, 1).
 
 Every convolution inside a block is an :class:`UntiedConv`: no per-channel bias, but a learned
 bias per texel *and* per channel, shape ``(H_out, W_out, C_out)``. The parameter tree therefore
@@ -59,11 +59,12 @@ again, so the output is ``(H, W, C_out)``).
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 __all__ = [
     "UntiedConv",
