@@ -58,7 +58,9 @@ class DataConfig:
 class TrainConfig:
     """Stage 1 (ground-truth height histories) for stage1_steps at learning_rate, then stage 2
     (rollouts of `rollout` steps, detached unless differentiable_rollout) for stage2_steps at
-    finetune_learning_rate. Point counts per predicted frame are (surface, perturbed, uniform).
+    finetune_learning_rate. Point counts per predicted frame are (surface, perturbed, uniform);
+    perturbed points are surface points plus N(0, perturbation_sigma) noise, and perturbed and
+    uniform points lie in the frame's box grown by box_margin (metres).
     A checkpoint every checkpoint_every steps, a metrics line every log_every; `seed` seeds
     the initialisation and the data stream."""
 
@@ -69,6 +71,8 @@ class TrainConfig:
     rollout: int = 2
     stage1_points: tuple = (10000, 10000, 2000)
     stage2_points: tuple = (1000, 1000, 500)
+    perturbation_sigma: float = 0.1
+    box_margin: float = 0.1
     differentiable_rollout: bool = False
     checkpoint_every: int = 2500
     log_every: int = 50

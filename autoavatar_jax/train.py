@@ -96,7 +96,8 @@ def _bookkeeping_free(config: ExperimentConfig):
 def _update(state: TrainState, cache: DeviceCache, context: BodyContext, model: ModelConfig, train: TrainConfig,
             stage: int):
     steps = 1 if stage == 1 else train.rollout
-    counts = PointCounts(*(train.stage1_points if stage == 1 else train.stage2_points))
+    counts = PointCounts(*(train.stage1_points if stage == 1 else train.stage2_points),
+                         sigma=train.perturbation_sigma, margin=train.box_margin)
     optimizer = make_optimizer(train)
     key, sample_key = jax.random.split(jax.random.wrap_key_data(state.key))
     window = sample_window(sample_key, cache, counts)

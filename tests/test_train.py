@@ -68,7 +68,7 @@ def read_metrics(run):
 def read_event_scalars(run) -> dict:
     """{tag: [(step, value), ...]} of every scalar in the run's TensorBoard event files, read
     with TensorBoard's record framing (u64 length, u32 crc, payload, u32 crc) and
-    tensorboardX's Event proto."""
+    tensorboardX's Event proto, restarts purged as TensorBoard purges them."""
     from tensorboardX.proto.event_pb2 import Event
 
     scalars = {}
@@ -78,6 +78,9 @@ def read_event_scalars(run) -> dict:
             (length,) = struct.unpack_from("<Q", content, offset)
             event = Event.FromString(content[offset + 12 : offset + 12 + length])
             offset += 12 + length + 4
+            if event.HasField("session_log") and event.session_log.status == event.session_log.START:
+                # A restart: TensorBoard drops what was logged at or after its step.
+                scalars = {tag: [(t, v) for t, v in values if t < event.step] for tag, values in scalars.items()}
             for value in event.summary.value:
                 scalars.setdefault(value.tag, []).append((int(event.step), float(value.simple_value)))
         assert offset == len(content), f"{path} ends inside a record"
@@ -184,6 +187,8 @@ def test_steps_trace_once_and_resume_reproduces_the_run(tmp_path, tiny_cache, da
     resumed = train(tiny_cache, part, TINY, resume=True, show_progress=False, data=data)
     again = read_metrics(part)
     assert [m["step"] for m in again] == [1, 2, 3, 4, 5]
+    # TensorBoard, too, shows each step once: the lost step 3 is purged, not shown twice.
+    assert [step for step, _ in read_event_scalars(part)["train/loss"]] == [1, 2, 3, 4, 5]
     np.testing.assert_allclose([m["loss"] for m in again], [m["loss"] for m in reference], rtol=1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(resumed.params), jax.tree_util.tree_leaves(final.params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)

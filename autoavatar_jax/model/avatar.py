@@ -88,14 +88,6 @@ def shift_history(heights, latest):
     return jnp.concatenate([heights[1:], latest[None]], axis=0)
 
 
-def init_avatar(key, config: ModelConfig, context: BodyContext) -> Avatar:
-    """An untrained Avatar, parameters initialised from key."""
-    heights = jnp.zeros((config.history, context.body.num_vertices))
-    poses = jnp.zeros((config.pose_frames, 75))
-    params = AutoAvatar(config).init(key, context, heights, poses, jnp.zeros((8, 3)))
-    return Avatar(params, context, config)
-
-
 class Rollout(NamedTuple):
     """K steps of one rollout: heights (K,N), each step's prediction re-encoded (zeros for
     methods that read no heights); frames, a Frame whose leaves lead with K (None when not
