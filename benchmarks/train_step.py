@@ -1,7 +1,12 @@
 """Seconds per training step and compile times, per method, stage and preset, as JSON.
 
 python benchmarks/train_step.py --cache CACHE [--presets quick,paper] [--methods ours,pose,...]
-    [--steps 3] [--sequences 2]
+    [--stages 1,2] [--steps 3] [--sequences 2] [--uv 64] [--points 2000,2000,500]
+    [--rollout-points 500,500,250] [--neighbours 20] [--decoder-hidden 128] [--no-body-prior]
+
+The size flags override every preset's values, e.g. the paper's network at UV 64:
+`--presets paper --uv 64 --points 2000,2000,500 --neighbours 20 --decoder-hidden 128
+--no-body-prior --methods ours --stages 1`.
 
 Steps run exactly as `autoavatar_jax.train.train` runs them: inputs committed to the device
 first, state threaded from step to step. The first call of a stage is its compile time (plus
@@ -74,11 +79,21 @@ def main():
     parser.add_argument("--stages", default="1,2")
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--sequences", type=int, default=2)
+    parser.add_argument("--uv", type=int, default=None, help="UV resolution")
+    parser.add_argument("--points", default=None, help="stage 1 points: surface,perturbed,uniform")
+    parser.add_argument("--rollout-points", default=None, help="stage 2 points per rollout step")
+    parser.add_argument("--neighbours", type=int, default=None)
+    parser.add_argument("--decoder-hidden", type=int, default=None)
+    parser.add_argument("--no-body-prior", action="store_true")
     args = parser.parse_args()
+    counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
+    overrides = dict(model=dict(uv_resolution=args.uv, neighbours=args.neighbours,
+                                decoder_hidden=args.decoder_hidden, body_prior=False if args.no_body_prior else None),
+                     train=dict(stage1_points=counts(args.points), stage2_points=counts(args.rollout_points)))
     results = []
     for preset in args.presets.split(","):
         for method in args.methods.split(","):
-            config = get_config(preset, method=method)
+            config = get_config(preset, **overrides).with_method(method)
             cache = Cache(args.cache)
             data = load_training_data(cache, config)
             caches = stand_in_caches(cache, config, args.sequences)
