@@ -1,10 +1,9 @@
 """Session-wide fixtures: the bodies, one tiny synthetic subject, its cache and one tiny
 finished experiment that the training, evaluation, experiment and animation tests all read.
 
-XLA's persistent compilation cache points at a directory of this run only, shared by its xdist
-workers: tests that build the same program from different Python functions (a re-traced jit,
-another module's wrapper, the other worker) then compile it once, and nothing is left behind or
-read from an earlier run.
+XLA's persistent compilation cache points at a directory of this run only: tests that build
+the same program from different Python functions (a re-traced jit, another module's wrapper)
+then compile it once, and nothing is left behind or read from an earlier run.
 """
 
 import os
@@ -33,18 +32,13 @@ EXPERIMENT_ARGS = [
     "--mesh-resolution", "32", "--quiet",
 ]
 
-# Made by the first process (pytest itself, or its xdist controller) and inherited by the xdist
-# workers through the environment, so a program one worker compiled is read by the other.
-CACHE_VARIABLE = "AUTOAVATAR_TEST_XLA_CACHE"
 _compilation_cache = None
 
 
 def pytest_configure(config):
     global _compilation_cache
-    if os.environ.get(CACHE_VARIABLE) is None:
-        _compilation_cache = tempfile.mkdtemp(prefix="autoavatar-xla-cache-")
-        os.environ[CACHE_VARIABLE] = _compilation_cache
-    jax.config.update("jax_compilation_cache_dir", os.environ[CACHE_VARIABLE])
+    _compilation_cache = tempfile.mkdtemp(prefix="autoavatar-xla-cache-")
+    jax.config.update("jax_compilation_cache_dir", _compilation_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
@@ -78,7 +72,6 @@ def pytest_collection_modifyitems(config, items):
 def pytest_unconfigure(config):
     if _compilation_cache is not None:
         shutil.rmtree(_compilation_cache, ignore_errors=True)
-        del os.environ[CACHE_VARIABLE]
 
 
 @pytest.fixture(scope="session")

@@ -107,25 +107,6 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
     np.testing.assert_allclose(jax.jit(avatar.encode)(frame_at(result, 1, 2)), predicted[1, 1], atol=5e-5)
 
 
-def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(small_body):
-    """A baseline's rollout re-encodes nothing (zero heights) yet keeps every step's frame:
-    head, hands and feet hold the first step's features, the rest follows the poses."""
-    avatar = _live_avatar(small_body, "pose")
-    n = avatar.context.body.num_vertices
-    poses = 0.2 * jax.random.normal(jax.random.key(4), (8, 75))
-    inputs = rollout_inputs(poses, jnp.zeros((8, n)), np.array([3]), avatar.config, 3)
-    result = rollouts(avatar, inputs)
-    assert np.all(np.asarray(result.heights) == 0.0)
-    features = np.asarray(result.frames.features[0])
-    mask = np.asarray(avatar.context.extremity)[np.asarray(avatar.context.observers)]
-    held, free = mask == 1.0, mask == 0.0
-    assert held.any() and free.any()
-    np.testing.assert_array_equal(features[2][held], features[0][held])
-    assert np.abs(features[2][free] - features[0][free]).max() > 1e-4
-    unheld = jax.jit(avatar.frame)(inputs.history[0], inputs.poses[0, 2:6]).features
-    np.testing.assert_allclose(features[2][free], np.asarray(unheld)[free], atol=1e-6)
-
-
 def test_height_errors():
     truth = jnp.array([[[0.01, -0.02, 0.0]]])
     predicted = jnp.array([[[0.012, 0.05, 0.003]]])

@@ -143,6 +143,38 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     np.testing.assert_allclose(scores["volume_change_mse"]["2"], volume, rtol=1e-5)
 
 
+def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):
+    """A baseline's rollout re-encodes nothing (zero heights) yet keeps every step's frame:
+    head, hands and feet hold the first step's features, the rest follows the poses. The
+    trained pose run with every weight moved, so that features differ between frames; one
+    start of two steps, the shapes the experiment's evaluation compiled for."""
+    import jax
+
+    from autoavatar_jax.data.cache import Cache
+    from autoavatar_jax.evaluate import rollout_inputs, rollouts
+    from autoavatar_jax.model.avatar import Avatar
+    from autoavatar_jax.runs import load_run
+
+    from helpers import perturbed
+
+    cache = Cache(tiny_experiment / "cache-quick")
+    trained, _ = load_run(tiny_experiment / "train" / "pose", cache)
+    avatar = Avatar(perturbed(trained.params, 2, 1e-2), trained.context, trained.config)
+    arrays = cache.arrays("chicken_wings")
+    inputs = rollout_inputs(arrays["poses"], arrays["heights"], np.array([10]), avatar.config, 2)
+    result = rollouts(avatar, inputs)
+    assert np.all(np.asarray(result.heights) == 0.0)
+    features = np.asarray(result.frames.features[0])
+    mask = np.asarray(avatar.context.extremity)[np.asarray(avatar.context.observers)]
+    held, free = mask == 1.0, mask == 0.0
+    assert held.any() and free.any()
+    np.testing.assert_array_equal(features[1][held], features[0][held])
+    assert np.abs(features[1][free] - features[0][free]).max() > 1e-4
+    frames = avatar.config.pose_frames
+    unheld = jax.jit(avatar.frame)(inputs.history[0], inputs.poses[0, 1 : 1 + frames]).features
+    np.testing.assert_allclose(features[1][free], np.asarray(unheld)[free], atol=1e-6)
+
+
 def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):
     out = tiny_experiment
     writes = count_writes(monkeypatch, files)
