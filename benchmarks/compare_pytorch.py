@@ -196,9 +196,9 @@ def torch_inputs(config, context, window) -> dict:
         if value.ndim == 3:  # (S,S,C) or (B,S,S,C) maps to NCHW
             value = value[None]
         tensors[name] = value.permute(0, 3, 1, 2).contiguous() if value.ndim == 4 else value
-    tensors["sample_texels"] = torch.from_numpy(np.asarray(raster.sample_texels, np.int64))
-    tensors["sample_weights"] = torch.from_numpy(np.asarray(raster.sample_weights, np.float32))
-    tensors["observers"] = torch.from_numpy(np.asarray(context.observers, np.int64))
+    tensors["sample_texels"] = torch.from_numpy(np.array(raster.sample_texels, np.int64))
+    tensors["sample_weights"] = torch.from_numpy(np.array(raster.sample_weights, np.float32))
+    tensors["observers"] = torch.from_numpy(np.array(context.observers, np.int64))
     tensors["resolution"] = model.uv_resolution
     return tensors
 

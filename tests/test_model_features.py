@@ -162,6 +162,20 @@ def test_softplus_matches_pytorch():
     np.testing.assert_allclose(softplus(x), expected, atol=1e-6)
 
 
+def test_softplus_derivatives_are_the_logistic_and_its_slope():
+    """The written-out derivative: sigmoid(100 x) below the threshold, 1 beyond it; its own
+    derivative 100 s (1 - s); both against finite differences in float64 (away from the
+    threshold's kink at x = 0.2)."""
+    x = np.concatenate([np.linspace(-0.1, 0.19, 40), np.linspace(0.21, 0.5, 10)])
+    s = 1.0 / (1.0 + np.exp(-100.0 * x))
+    first = jax.vmap(jax.grad(softplus))(jnp.asarray(x, jnp.float32))
+    np.testing.assert_allclose(first, np.where(100 * x > 20, 1.0, s), atol=1e-6)
+    second = jax.vmap(jax.grad(jax.grad(softplus)))(jnp.asarray(x, jnp.float32))
+    np.testing.assert_allclose(second, np.where(100 * x > 20, 0.0, 100.0 * s * (1.0 - s)), rtol=1e-4, atol=1e-4)
+    with jax.enable_x64(True):
+        check_grads(softplus, (jnp.asarray(x, jnp.float64),), order=2, modes=["fwd", "rev"], eps=1e-6)
+
+
 def test_igr_loss_terms_against_numpy():
     """A field whose gradient norm is |p| / r, 1 on its zero set only, scored on points off
     the surface: every term, its point set and its weight in the total against numpy."""

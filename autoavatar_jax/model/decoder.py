@@ -5,6 +5,8 @@ MLP pools them with learned soft weights into one signed distance.
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -13,11 +15,22 @@ NUM_FREQUENCIES = 4
 KNN_CHUNK = 4096
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
 def softplus(x, beta: float = 100.0, threshold: float = 20.0):
     """PyTorch's Softplus(beta, threshold): log(1 + exp(beta x)) / beta, linear beyond the
-    threshold."""
+    threshold. Its derivative is the logistic sigmoid(beta x) (1 beyond the threshold), written
+    out: the IGR loss differentiates the decoder twice, and autodiff through `logaddexp` builds
+    several times the elementwise work of the logistic's own derivative, s (1 - s)."""
     scaled = beta * x
     return jnp.where(scaled > threshold, x, jax.nn.softplus(jnp.minimum(scaled, threshold)) / beta)
+
+
+@softplus.defjvp
+def _softplus_jvp(beta, threshold, primals, tangents):
+    (x,), (t,) = primals, tangents
+    scaled = beta * x
+    slope = jnp.where(scaled > threshold, 1.0, jax.nn.sigmoid(jnp.minimum(scaled, threshold)))
+    return softplus(x, beta, threshold), slope * t
 
 
 def knn(queries, observers, k: int):
