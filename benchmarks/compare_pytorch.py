@@ -16,7 +16,8 @@ computed once before timing and handed to it, which only favours PyTorch: the pr
 computes all of it, window sampling included, every step.
 
 Each configuration is UV resolution : surface,perturbed,uniform points. Printed per
-configuration: seconds per step of each (the mean of --steps steps after two warm-up steps),
+configuration: seconds per step of each (the median of --steps steps after two warm-up steps,
+the two timed alternately, since step times on a shared machine drift by tens of percent),
 the ratio (PyTorch / project), the project step's FLOPs from XLA's cost analysis, and the
 achieved fraction of this machine's f32 matmul peak, measured in the same run.
 """
@@ -203,13 +204,19 @@ def torch_inputs(config, context, window) -> dict:
     return tensors
 
 
-def timed(step, steps: int) -> float:
-    step()
-    step()
-    started = time.perf_counter()
+def timed_pair(first, second, steps: int) -> tuple[float, float]:
+    """Median seconds per call of two step functions, after two warm-up calls each, timed
+    alternately so that a slow spell of the machine falls on both."""
+    for _ in range(2):
+        first()
+        second()
+    times = ([], [])
     for _ in range(steps):
-        step()
-    return (time.perf_counter() - started) / steps
+        for step, spent in zip((first, second), times):
+            started = time.perf_counter()
+            step()
+            spent.append(time.perf_counter() - started)
+    return float(np.median(times[0])), float(np.median(times[1]))
 
 
 def matmul_peak_flops(size: int = 2048, repeats: int = 5) -> float:
@@ -232,7 +239,7 @@ def main():
     parser.add_argument("--cache", required=True)
     parser.add_argument("--configs", nargs="+", default=list(DEFAULT_CONFIGS),
                         help="UV:surface,perturbed,uniform per configuration")
-    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--sequences", type=int, default=2)
     args = parser.parse_args()
     threads = os.cpu_count()
@@ -258,14 +265,13 @@ def main():
             carry["state"], metrics = step(carry["state"], stage1, context)
             jax.block_until_ready(metrics["loss"])
 
-        jax_seconds = timed(jax_step, args.steps)
-
         window = sample_window(jax.random.key(0), stage1, PointCounts(*counts))
         torch.manual_seed(0)
         net = TorchAutoAvatar(int(uv))
         optimizer = torch.optim.Adam(net.parameters(), lr=1e-4)
-        torch_seconds = timed(torch_step_fn(net, optimizer, torch_inputs(config, data.context, window),
-                                            config.model.neighbours, PointCounts(*counts)), args.steps)
+        torch_step = torch_step_fn(net, optimizer, torch_inputs(config, data.context, window),
+                                   config.model.neighbours, PointCounts(*counts))
+        jax_seconds, torch_seconds = timed_pair(jax_step, torch_step, args.steps)
         entry = {"uv_resolution": int(uv), "points": list(counts), "neighbours": config.model.neighbours,
                  "decoder_hidden": config.model.decoder_hidden, "vertices": int(data.context.body.num_vertices),
                  "observers": int(data.context.observers.shape[0]),
