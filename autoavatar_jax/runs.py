@@ -134,8 +134,8 @@ class Checkpoints:
                 raise ValueError(f"{where}: key {key} has shape {tuple(saved[key].shape)}, the configuration's "
                                  f"model {tuple(value.shape)}")
         restored = self.manager.restore(step, args=ocp.args.StandardRestore(expected))
-        leaves = [restored[leaf_name(path)] for path, _ in jax.tree_util.tree_flatten_with_path(like)[0]]
-        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves)
+        # `expected` is in the flattening order of `like`.
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [restored[k] for k in expected])
 
     def close(self) -> None:
         self.manager.close()

@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import trimesh
 from tqdm import tqdm
@@ -232,7 +233,7 @@ def motion_inputs(poses, first: int, config: ModelConfig, num_vertices: int, his
     padded = np.concatenate([np.repeat(poses[:1], before, axis=0), poses])
     if history is None:
         history = np.zeros((config.history, num_vertices), np.float32)
-    return RolloutInputs(jax.numpy.asarray(padded[first:][None]), jax.numpy.asarray(history, np.float32)[None])
+    return RolloutInputs(jnp.asarray(padded[first:][None]), jnp.asarray(history, jnp.float32)[None])
 
 
 def predict_segment(avatar: Avatar, poses, first: int = 0, history=None) -> Segment:

@@ -91,6 +91,11 @@ class ModelConfig:
         return self.tcn_window if self.method == "pose_tcn" else self.history + 1
 
     @property
+    def frame_channels(self) -> int:
+        """Channels of the features `AutoAvatar.encode` returns: C, plus the prior's offsets."""
+        return self.feature_channels + int(self.body_prior)
+
+    @property
     def unet_channels(self) -> int:
         c = self.compressed_channels
         return {
@@ -253,10 +258,15 @@ class Frame:
     normals: jax.Array
 
 
+def posed_body(context: BodyContext, pose):
+    """The body posed by pose (75,): the `lbs` result and its unit vertex normals (N,3)."""
+    posed = lbs(context.body, pose)
+    return posed, vertex_normals(posed.vertices, context.body.faces)
+
+
 def posed_frame(context: BodyContext, pose, features) -> Frame:
     """The Frame of per-vertex features (N,C) on the body posed by pose (75,)."""
-    posed = lbs(context.body, pose)
-    normals = vertex_normals(posed.vertices, context.body.faces)
+    posed, normals = posed_body(context, pose)
     return Frame(
         features=features[context.observers],
         observers=F.to_root_frame(posed.vertices[context.observers], posed.joint_frames),

@@ -16,7 +16,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.model.autoavatar import (
     AutoAvatar,
     BodyContext,
@@ -25,6 +24,7 @@ from autoavatar_jax.model.autoavatar import (
     encode_heights,
     frame_sdf,
     freeze_extremities,
+    posed_body,
     posed_frame,
 )
 
@@ -70,8 +70,8 @@ class Avatar:
     def heights_of(self, sdf, pose):
         """Any surface sdf ((P,3) -> (P,)) as this avatar's signed heights (N,) along its body
         posed by pose (75,): how another model's prediction becomes this one's history."""
-        vertices = lbs(self.context.body, pose).vertices
-        return encode_heights(sdf, vertices, vertex_normals(vertices, self.context.body.faces), self.config)
+        posed, normals = posed_body(self.context, pose)
+        return encode_heights(sdf, posed.vertices, normals, self.config)
 
     def step(self, heights, poses, reference=None, hold=True):
         """One autoregressive step: (the predicted Frame, the next history (T,N)), which drops
@@ -115,24 +115,21 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
     if steps < 1:
         raise ValueError(f"rollout poses must hold the {frames - 1} poses before the first predicted frame and at "
                          f"least one predicted frame: got {poses.shape[0]} poses")
-    channels = jax.eval_shape(avatar.features, history, poses[:frames]).shape[-1]
-    reference = jnp.zeros((avatar.context.observers.shape[0], channels), history.dtype)
+    # Held extremities read the first step's observer features; without the hold nothing is carried.
+    reference = None
+    if hold_extremities:
+        reference = jnp.zeros((avatar.context.observers.shape[0], avatar.config.frame_channels), history.dtype)
 
     def step(carry, r):
         heights, reference = carry
         window = jax.lax.dynamic_slice_in_dim(poses, r, frames)
+        frame, next_heights = avatar.step(heights, window, reference, hold=r > 0)
         if hold_extremities:
             # The first step holds nothing and becomes the reference of the later ones.
-            frame, next_heights = avatar.step(heights, window, reference, hold=r > 0)
             reference = jnp.where(r == 0, frame.features, reference)
-        else:
-            frame, next_heights = avatar.step(heights, window)
-        outputs = (heights_out(next_heights), frame if keep_frames else None,
-                   None if observe is None else observe(frame, r))
+        latest = next_heights[-1] if avatar.config.uses_heights else jnp.zeros_like(next_heights[-1])
+        outputs = (latest, frame if keep_frames else None, None if observe is None else observe(frame, r))
         return (next_heights, reference), outputs
-
-    def heights_out(next_heights):
-        return next_heights[-1] if avatar.config.uses_heights else jnp.zeros_like(next_heights[-1])
 
     body = jax.checkpoint(step) if checkpoint else step
     _, (heights, kept, observed) = jax.lax.scan(body, (history, reference), jnp.arange(steps))
