@@ -11,21 +11,20 @@
   squared difference of the two changes over frames and kept vertices (head, hands and feet
   excluded by a mask).
 
-Closest points (:func:`closest_distances`) are exact, not sampled: every point is tested against
-every triangle that can be its closest one by a provable bound (described there), and the
-distance to each candidate is Ericson's closest point on a triangle (*Real-Time Collision
-Detection*, Sec. 5.1.5), vectorised over all (point, triangle) pairs
-(:func:`point_triangle_distance`).
+Closest points (:func:`closest_distances`) are exact, not sampled: libigl's axis-aligned
+bounding-box tree finds every point's closest triangle (``igl.point_mesh_squared_distance``).
+Which feature of that triangle holds the closest point, and so the pseudo-normal of the inside
+test, comes from Ericson's closest point on a triangle (*Real-Time Collision Detection*,
+Sec. 5.1.5), vectorised over the points (:func:`point_triangle_distance`).
 """
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Callable, Sequence
 
+import igl
 import jax
 import numpy as np
-from scipy.spatial import cKDTree
 
 __all__ = [
     "closest_distances",
@@ -44,16 +43,6 @@ InsideFn = Callable[[np.ndarray], np.ndarray]
 # that edge, so the distance error is at most this fraction of the longest edge, whereas the
 # barycentric region tests would divide by an area that is mostly rounding noise.
 _DEGENERATE_SINE = 1e-12
-
-# Points per k-d tree query and (point, triangle) pairs per distance evaluation: bounds the
-# memory of the candidate lists and of the about 600 bytes of temporaries per pair.
-_BLOCK = 4096
-_PAIRS = 1 << 17
-
-# Triangles are grouped by circumradius-like size in octaves above the median, so that a few
-# large triangles do not widen the candidate search of all the others; more octaves than this
-# share the last group.
-_MAX_OCTAVES = 16
 
 # Region codes returned by _closest_on_triangles: the face, its corners, its edges.
 _FACE, _VERTEX_A, _VERTEX_B, _VERTEX_C, _EDGE_AB, _EDGE_BC, _EDGE_CA = range(7)
@@ -207,83 +196,21 @@ def point_triangle_distance(points, triangles) -> np.ndarray:
     return np.linalg.norm(points - closest, axis=1)
 
 
-def _octave_groups(radii: np.ndarray) -> list[np.ndarray]:
-    """Face ids grouped by the octave of their radius above the median radius."""
-    scale = max(float(np.median(radii)), np.finfo(np.float64).tiny)
-    octave = np.floor(np.log2(np.maximum(radii / scale, 1.0))).astype(np.intp)
-    octave = np.minimum(octave, _MAX_OCTAVES)
-    return [np.flatnonzero(octave == k) for k in np.unique(octave)]
-
-
 def _closest_faces(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
     """Exact distances ``(S,)`` of ``points`` to the mesh and the id ``(S,)`` of a closest face."""
-    triangles = vertices[faces]
-    centroids = triangles.mean(axis=1)
-    radii = np.linalg.norm(triangles - centroids[:, None], axis=2).max(axis=1)
-    # Unreferenced vertices are not part of the surface, so they cannot bound the distance.
-    vertex_tree = cKDTree(vertices[np.unique(faces)])
-    centroid_tree = cKDTree(centroids)
-    groups = [(ids, cKDTree(centroids[ids]), radii[ids].max()) for ids in _octave_groups(radii)]
-    # Rounding in the k-d tree's and our distances must not drop a triangle at the bound.
-    scale = max(np.abs(vertices).max(), np.abs(points).max(initial=0.0))
-    slack = 64 * np.finfo(np.float64).eps * scale
-
-    distances = np.empty(len(points))
-    closest_face = np.empty(len(points), dtype=np.intp)
-    for start in range(0, len(points), _BLOCK):
-        block = points[start : start + _BLOCK]
-        to_vertex, _ = vertex_tree.query(block, workers=-1)
-        _, nearest = centroid_tree.query(block, workers=-1)
-        to_nearest, _ = _closest_on_triangles(block, triangles[nearest])
-        bound = np.minimum(to_vertex, np.linalg.norm(block - to_nearest, axis=1))
-        bound = bound * (1 + 1e-12) + slack
-
-        point_ids, face_ids = [], []
-        for ids, tree, group_radius in groups:
-            lists = tree.query_ball_point(
-                block, bound + group_radius, return_sorted=False, workers=-1
-            )
-            counts = np.fromiter(map(len, lists), dtype=np.intp, count=len(lists))
-            found = np.fromiter(
-                itertools.chain.from_iterable(lists), dtype=np.intp, count=int(counts.sum())
-            )
-            point_ids.append(np.repeat(np.arange(len(block)), counts))
-            face_ids.append(ids[found])
-        point_ids = np.concatenate(point_ids)
-        face_ids = np.concatenate(face_ids)
-        # The group's largest radius admits more than each triangle's own radius does; dropping
-        # the difference here is cheaper than the distances it saves.
-        near = np.linalg.norm(block[point_ids] - centroids[face_ids], axis=1)
-        keep = near <= bound[point_ids] + radii[face_ids]
-        point_ids, face_ids = point_ids[keep], face_ids[keep]
-
-        pair_distances = np.empty(len(point_ids))
-        for pairs in range(0, len(point_ids), _PAIRS):
-            chunk = slice(pairs, pairs + _PAIRS)
-            queries = block[point_ids[chunk]]
-            closest, _ = _closest_on_triangles(queries, triangles[face_ids[chunk]])
-            pair_distances[chunk] = np.linalg.norm(queries - closest, axis=1)
-        best = np.full(len(block), np.inf)
-        np.minimum.at(best, point_ids, pair_distances)
-        # Any pair attaining the minimum names a closest face; ties share the closest point.
-        winners = pair_distances == best[point_ids]
-        closest_face[start + point_ids[winners]] = face_ids[winners]
-        distances[start : start + len(block)] = best
-    return distances, closest_face
+    squared, face, _ = igl.point_mesh_squared_distance(
+        np.ascontiguousarray(points, np.float64), np.ascontiguousarray(vertices, np.float64),
+        np.ascontiguousarray(faces, np.int64),
+    )
+    return np.sqrt(squared), face
 
 
 def closest_distances(points, vertices, faces) -> np.ndarray:
     """Exact distances ``(S,)`` (float64, metres) of ``points`` ``(S, 3)`` to a triangle mesh.
 
     ``vertices`` is ``(V, 3)`` and ``faces`` ``(F, 3)`` integer indices; vertices that no face
-    uses are ignored. The result equals the brute-force minimum over all triangles, without its
-    ``S x F`` cost: every point gets an upper bound ``u`` on its distance, the smaller of the
-    distances to the nearest mesh vertex and to the triangle of the nearest centroid (both are
-    distances to points of the mesh). A triangle within ``u`` of the point has its centroid
-    within ``u + r_t`` of it, ``r_t`` being the largest centroid-to-corner distance of the
-    triangle, so the closest triangle is among those whose centroid lies within ``u + R`` (``R``
-    the largest ``r_t`` of a group of triangles of similar size, searched with that group's k-d
-    tree) and within ``u + r_t``; the distance is the minimum over these candidates.
+    uses are ignored. The result is the brute-force minimum over all triangles, found through
+    libigl's bounding-box tree instead of at its ``S x F`` cost.
     """
     points = _check_points("points", points, "S")
     vertices = _check_points("vertices", vertices, "V")
@@ -373,6 +300,11 @@ def inside_fractions(inside: InsideFn | Sequence[InsideFn], centers, offsets) ->
     return fractions.reshape(centers.shape[:-1])
 
 
+def _sum_rows(ids: np.ndarray, rows: np.ndarray, count: int) -> np.ndarray:
+    """``(count, 3)`` sums of ``rows`` ``(R, 3)`` grouped by ``ids`` ``(R,)``."""
+    return np.stack([np.bincount(ids, weights=rows[:, k], minlength=count) for k in range(3)], axis=1)
+
+
 def _feature_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Pseudo-normals ``(F, 7, 3)`` of each face's features, indexed by region code.
 
@@ -396,16 +328,14 @@ def _feature_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     angles = np.arctan2(
         np.linalg.norm(np.cross(leaving, arriving), axis=2), (leaving * arriving).sum(axis=2)
     )
-    vertex_normals = np.zeros_like(vertices)
-    corner_normals = angles[:, :, None] * normals[:, None]
-    np.add.at(vertex_normals, faces.ravel(), corner_normals.reshape(-1, 3))
+    corner_normals = (angles[:, :, None] * normals[:, None]).reshape(-1, 3)
+    vertex_normals = _sum_rows(faces.ravel(), corner_normals, len(vertices))
 
     # Edge k of a face runs from corner k to corner k + 1: ab, bc, ca.
-    face_edges = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], axis=2), axis=2)
-    _, edge_ids = np.unique(face_edges.reshape(-1, 2), axis=0, return_inverse=True)
-    edge_ids = edge_ids.reshape(-1)
-    edge_normals = np.zeros((edge_ids.max() + 1, 3))
-    np.add.at(edge_normals, edge_ids, np.repeat(normals, 3, axis=0))
+    face_edges = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], axis=2), axis=2).astype(np.int64)
+    edge_keys = (face_edges[..., 0] * len(vertices) + face_edges[..., 1]).reshape(-1)
+    _, edge_ids = np.unique(edge_keys, return_inverse=True)
+    edge_normals = _sum_rows(edge_ids, np.repeat(normals, 3, axis=0), edge_ids.max() + 1)
 
     features = np.empty((len(faces), 7, 3))
     features[:, _FACE] = normals

@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from autoavatar_jax import metrics
 from autoavatar_jax.metrics import (
     closest_distances,
     cube_offsets,
@@ -140,17 +139,6 @@ def test_closest_distances_equal_brute_force_and_trimesh():
     far = expected > 1e-3
     assert far.sum() > 400
     np.testing.assert_allclose(got[far], expected[far], rtol=0, atol=1e-7)
-
-
-def test_closest_distances_in_small_chunks(monkeypatch):
-    rng = np.random.default_rng(4)
-    vertices, faces = _jittered_sphere(rng)
-    points = np.concatenate([rng.uniform(-1.5, 1.5, (250, 3)), rng.normal(size=(50, 3)) * 5])
-    whole = closest_distances(points, vertices, faces)
-    monkeypatch.setattr(metrics, "_BLOCK", 64)
-    monkeypatch.setattr(metrics, "_PAIRS", 997)
-    np.testing.assert_array_equal(closest_distances(points, vertices, faces), whole)
-    np.testing.assert_allclose(whole, _brute_force(points, vertices, faces), rtol=0, atol=1e-9)
 
 
 def test_closest_distances_with_very_uneven_triangles():
