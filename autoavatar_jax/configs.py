@@ -58,7 +58,9 @@ class DataConfig:
 class TrainConfig:
     """Stage 1 (ground-truth height histories) for stage1_steps at learning_rate, then stage 2
     (rollouts of `rollout` steps, detached unless differentiable_rollout) for stage2_steps at
-    finetune_learning_rate. Point counts per predicted frame are (surface, perturbed, uniform);
+    finetune_learning_rate, averaging the loss of `batch` windows a step (the paper draws one;
+    with several devices the windows are split evenly between them). Point counts per predicted
+    frame are (surface, perturbed, uniform);
     perturbed points are surface points plus N(0, perturbation_sigma) noise, and perturbed and
     uniform points lie in the frame's box grown by box_margin (metres).
     A checkpoint every checkpoint_every steps, a metrics line every log_every; `seed` seeds
@@ -69,6 +71,7 @@ class TrainConfig:
     learning_rate: float = 1e-4
     finetune_learning_rate: float = 1e-5
     rollout: int = 2
+    batch: int = 1
     stage1_points: tuple = (10000, 10000, 2000)
     stage2_points: tuple = (1000, 1000, 500)
     perturbation_sigma: float = 0.1
@@ -87,7 +90,7 @@ class TrainConfig:
         for name in ("stage1_steps", "stage2_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("rollout", "checkpoint_every", "log_every"):
+        for name in ("rollout", "batch", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
 

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from autoavatar_jax.configs import EvaluationConfig
 from autoavatar_jax.data.cache import Cache
@@ -25,6 +26,7 @@ from autoavatar_jax.meshing import MeshResult, grid_for_box, mesh_sdf
 from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_prediction_mm, volume_change_mse
 from autoavatar_jax.model.autoavatar import Frame, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, Rollout, rollout
+from autoavatar_jax.sharding import replicate, shard_leading
 
 
 def start_frames(num_frames: int, history: int, horizon: int, every: int) -> np.ndarray:
@@ -74,6 +76,20 @@ def rollouts(avatar: Avatar, inputs: RolloutInputs) -> Rollout:
     whose heights (S,K,N) and frames lead with (S,K). The avatar's config is static, so this
     compiles once per configuration and input shapes."""
     return jax.vmap(functools.partial(rollout, avatar, hold_extremities=True))(inputs.poses, inputs.history)
+
+
+def sharded_rollouts(avatar: Avatar, inputs: RolloutInputs, mesh: Mesh | None = None) -> Rollout:
+    """`rollouts` with the S starts split over the devices of a `sharding.data_mesh` (padded to a
+    multiple of them with copies of the last start, which are dropped again); the result on
+    the mesh's first device, where meshing and the metrics read it."""
+    if mesh is None or mesh.size == 1:
+        return rollouts(avatar, inputs)
+    count = inputs.poses.shape[0]
+    pad = (-count) % mesh.size
+    padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), inputs)
+    result = rollouts(replicate(avatar, mesh), shard_leading(padded, mesh))
+    first = jax.tree_util.tree_map(lambda x: x[:count], result)
+    return jax.device_put(first, mesh.devices.flat[0])
 
 
 def frame_at(result: Rollout, start: int, step: int) -> Frame:
@@ -154,13 +170,14 @@ class StepRecord:
 def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop: int, settings: EvaluationConfig,
                       scan_fractions: ScanFractions | None = None,
                       keep_mesh: Callable[[int, int], bool] | None = None, extra_steps: tuple = (),
-                      progress=None) -> Iterator[StepRecord]:
+                      progress=None, mesh: Mesh | None = None) -> Iterator[StepRecord]:
     """Scores the rollouts of one evaluation range [first, stop) of sequence `name`: starts
     every settings.every frames, every start rolled out at once, meshes and metrics only at
     the reported steps; yields a StepRecord per start and step. scan_fractions enables the
     volume change (over vertices off head, hands and feet). keep_mesh(start_index, step)
     says which meshes the records carry; extra_steps are meshed (not scored) for the starts
-    and steps it keeps. progress, a tqdm bar, advances once per record."""
+    and steps it keeps. progress, a tqdm bar, advances once per record. With a mesh of
+    several devices the starts roll out split over them (`sharded_rollouts`)."""
     arrays = cache.arrays(name)
     config = avatar.config
     starts = first + start_frames(stop - first, reads_before(config), settings.horizon, settings.every)
@@ -168,7 +185,7 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
         return
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts, config,
                             settings.horizon)
-    result = rollouts(avatar, inputs)
+    result = sharded_rollouts(avatar, inputs, mesh)
     keep_mesh = keep_mesh or (lambda start_index, step: False)
     keep = np.asarray(avatar.context.extremity) < 0.5
     offsets = None if scan_fractions is None else jnp.asarray(scan_fractions.offsets, jnp.float32)

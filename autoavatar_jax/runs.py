@@ -196,7 +196,8 @@ class RunDir:
                 raise ValueError(f"{self.path} belongs to another configuration: " + "; ".join(differences))
             if not resume:
                 raise ValueError(f"{self.path} already holds a run; pass --resume to continue it or use another --out")
-        files.write_json(self.config_path, record)
+        if jax.process_index() == 0:
+            files.write_json(self.config_path, record)
 
     def checkpoints(self) -> Checkpoints:
         return Checkpoints(self.path)
@@ -246,7 +247,10 @@ class MetricsLog:
     `RunDir.rewind_metrics` drops the lines."""
 
     def __init__(self, run: RunDir, tensorboard: bool | None = None, resumed_at: int | None = None):
-        self.writer = None
+        self.writer = self.file = None
+        # Every process of a multi-host run computes the same metrics; the first one logs them.
+        if jax.process_index() != 0:
+            return
         if tensorboard is not False:
             try:
                 from tensorboardX import SummaryWriter
@@ -266,6 +270,8 @@ class MetricsLog:
 
     def write(self, entry: dict) -> None:
         """entry: {"step": int, name: number, ...}, one line of metrics.jsonl."""
+        if self.file is None:
+            return
         self.file.write(json.dumps(entry) + "\n")
         self.file.flush()
         if self.writer is not None:
@@ -275,6 +281,7 @@ class MetricsLog:
             self.writer.flush()
 
     def close(self) -> None:
-        self.file.close()
+        if self.file is not None:
+            self.file.close()
         if self.writer is not None:
             self.writer.close()

@@ -3,7 +3,7 @@ with ground-truth height histories, stage 2 on rollouts that re-encode their own
 
 python -m autoavatar_jax.train --cache CACHE --out RUN --preset quick|paper
     --method ours|pose|pose_dpose|pose_tcn [--stage1-steps N] [--stage2-steps M] [--resume]
-    [--differentiable-rollout] [--tensorboard]
+    [--differentiable-rollout] [--tensorboard] [--batch B] [--devices D] [--distributed]
 
 The run directory's layout is `runs`': the whole configuration, metrics.jsonl (and TensorBoard
 events when tensorboardX is installed), and orbax checkpoints written atomically every
@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, get_config
@@ -32,6 +33,7 @@ from autoavatar_jax.model.autoavatar import METHODS, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, rollout
 from autoavatar_jax.model.losses import LossWeights, igr_loss
 from autoavatar_jax.runs import MetricsLog, RunDir, TrainState, init_state, make_optimizer, run_record
+from autoavatar_jax.sharding import BATCH_AXIS, check_batch, data_mesh, replicate
 
 
 def _frame_loss(avatar: Avatar, window, weights: LossWeights, frame, r):
@@ -94,16 +96,26 @@ def _bookkeeping_free(config: ExperimentConfig):
 
 
 def _update(state: TrainState, cache: DeviceCache, context: BodyContext, model: ModelConfig, train: TrainConfig,
-            stage: int):
+            stage: int, batch_sharding: NamedSharding | None = None):
     steps = 1 if stage == 1 else train.rollout
     counts = PointCounts(*(train.stage1_points if stage == 1 else train.stage2_points),
                          sigma=train.perturbation_sigma, margin=train.box_margin)
     optimizer = make_optimizer(train)
     key, sample_key = jax.random.split(jax.random.wrap_key_data(state.key))
-    window = sample_window(sample_key, cache, counts)
-    (loss, terms), grads = jax.value_and_grad(window_loss, has_aux=True)(
-        state.params, context, window, model, train, steps
-    )
+    # One window draws from the step's key itself, as the paper's single-window step always has.
+    window_keys = sample_key[None] if train.batch == 1 else jax.random.split(sample_key, train.batch)
+    if batch_sharding is not None:
+        # Each device draws and differentiates its own windows; the mean over the batch, and so
+        # the gradient, is then reduced across devices by XLA.
+        window_keys = jax.lax.with_sharding_constraint(window_keys, batch_sharding)
+    windows = jax.vmap(sample_window, in_axes=(0, None, None))(window_keys, cache, counts)
+
+    def batch_loss(params):
+        losses, terms = jax.vmap(window_loss, in_axes=(None, None, 0, None, None, None))(
+            params, context, windows, model, train, steps)
+        return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
+
+    (loss, terms), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params)
     finite = jnp.isfinite(loss) & jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
     )
@@ -121,15 +133,22 @@ def _update(state: TrainState, cache: DeviceCache, context: BodyContext, model: 
     return new_state, {"loss": loss, **terms, "finite": finite}
 
 
-# The configurations are static: jit compiles once per (model, training fields, stage).
-_jitted_update = jax.jit(_update, static_argnums=(3, 4, 5), donate_argnums=0)
+# The configurations and the batch sharding are static: jit compiles once per (model, training
+# fields, stage, device mesh).
+_jitted_update = jax.jit(_update, static_argnums=(3, 4, 5, 6), donate_argnums=0)
 
 
-def train_step(config: ExperimentConfig, stage: int):
+def train_step(config: ExperimentConfig, stage: int, mesh: Mesh | None = None):
     """The jitted update of stage 1 (rollout 1) or 2 (train.rollout):
-    (state, cache, context) -> (state, metrics). Draws its window on the device."""
+    (state, cache, context) -> (state, metrics). Draws its train.batch windows on the device;
+    with a `data_mesh` of several devices, each draws and differentiates its share of them
+    (the inputs replicated over the mesh: `replicate`)."""
     model, train = _bookkeeping_free(config)
-    return lambda state, cache, context: _jitted_update(state, cache, context, model, train, stage)
+    batch_sharding = None
+    if mesh is not None and mesh.size > 1:
+        check_batch(train.batch, mesh)
+        batch_sharding = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
+    return lambda state, cache, context: _jitted_update(state, cache, context, model, train, stage, batch_sharding)
 
 
 @dataclasses.dataclass
@@ -153,10 +172,14 @@ def load_training_data(cache, config: ExperimentConfig) -> TrainingData:
 
 def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_progress: bool = True,
           data: TrainingData | None = None, max_steps: int | None = None,
-          tensorboard: bool | None = None) -> TrainState:
+          tensorboard: bool | None = None, devices: int | None = None) -> TrainState:
     """Trains (or resumes) a run of config on a cache (a `Cache` or its directory); returns the
     final state. `max_steps` stops this call after that many steps (checkpointing where it
-    stops), for time-sliced training; tensorboard as for `runs.MetricsLog`."""
+    stops), for time-sliced training; tensorboard as for `runs.MetricsLog`. The batch is split
+    over the first `devices` devices (default: every visible one, `sharding.data_mesh`); a
+    batch they do not divide is refused before anything runs."""
+    mesh = data_mesh(devices)
+    check_batch(config.train.batch, mesh)
     data = load_training_data(cache, config) if data is None else data
     if (data.stages[1].history, data.stages[2].rollout) != (config.model.pose_frames - 1, config.train.rollout):
         raise ValueError(f"the training data holds windows of {data.stages[1].history} poses before and "
@@ -173,12 +196,11 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
         else:
             state = init_state(config, data.context)
         run.rewind_metrics(int(state.step))
-        steps = {stage: train_step(config, stage) for stage in (1, 2)}
-        # Committing every input to one device up front: jit keys its executables on whether
-        # arguments are committed, and step outputs are, so uncommitted first inputs would cost
-        # a second compilation of each stage.
-        device = jax.devices()[0]
-        state, context, stages = jax.device_put((state, data.context, data.stages), device)
+        steps = {stage: train_step(config, stage, mesh) for stage in (1, 2)}
+        # Committing every input up front: jit keys its executables on whether arguments are
+        # committed, and step outputs are, so uncommitted first inputs would cost a second
+        # compilation of each stage.
+        state, context, stages = replicate((state, data.context, data.stages), mesh)
 
         start, total = int(state.step), train_config.total_steps
         stop = total if max_steps is None else min(total, start + max_steps)
@@ -186,7 +208,7 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
         last_step = start
         with MetricsLog(run, tensorboard, resumed_at=start if start else None) as log, \
                 tqdm(total=total, initial=start, desc=f"train {config.model.method}", unit="step",
-                     disable=not show_progress) as bar:
+                     disable=not show_progress or jax.process_index() != 0) as bar:
             for step in range(start, stop):
                 stage = 1 if step < train_config.stage1_steps else 2
                 state, metrics = steps[stage](state, stages[stage], context)
@@ -221,6 +243,11 @@ def main(argv=None) -> int:
     parser.add_argument("--finetune-learning-rate", type=float, default=None, help="stage 2 Adam rate")
     parser.add_argument("--surface-weight", type=float, default=None, help="weight of the mean |f| loss term")
     parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--batch", type=int, default=None,
+                        help="windows per step (default 1, the paper's), split evenly over the devices")
+    parser.add_argument("--devices", type=int, default=None, help="devices to train on (default: every visible one)")
+    parser.add_argument("--distributed", action="store_true",
+                        help="call jax.distributed.initialize() first: one process per host, every host's devices")
     parser.add_argument("--differentiable-rollout", action="store_true",
                         help="back-propagate through the height encoding of the rollout")
     parser.add_argument("--tensorboard", action="store_true", default=None,
@@ -228,16 +255,18 @@ def main(argv=None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    if args.distributed:
+        jax.distributed.initialize()
     try:
         config = get_config(
             args.preset, method=args.method, uv_resolution=args.uv_resolution,
-            train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps, seed=args.seed,
+            train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps, seed=args.seed, batch=args.batch,
                        learning_rate=args.learning_rate, finetune_learning_rate=args.finetune_learning_rate,
                        loss_weights=None if args.surface_weight is None else LossWeights(surface=args.surface_weight),
                        differentiable_rollout=args.differentiable_rollout or None),
         )
         state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet,
-                      tensorboard=args.tensorboard)
+                      tensorboard=args.tensorboard, devices=args.devices)
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -41,6 +41,7 @@ from autoavatar_jax.evaluate import ScanFractions, count_records, evaluate_seque
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.autoavatar import METHODS, PAPER_NAMES
 from autoavatar_jax.runs import RunDir, load_run
+from autoavatar_jax.sharding import data_mesh
 from autoavatar_jax.train import train
 from experiments import report
 
@@ -77,6 +78,8 @@ def parse_args(argv=None):
                         help="override the preset's stage 1 point counts: surface,perturbed,uniform")
     parser.add_argument("--rollout-points", type=str, default=None,
                         help="override the preset's stage 2 point counts per rollout step")
+    parser.add_argument("--batch", type=int, default=None,
+                        help="training windows per step (default 1, the paper's), split over every visible device")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser.parse_args(argv)
 
@@ -127,7 +130,7 @@ def experiment_config(args) -> ExperimentConfig:
         args.preset,
         data=dict(frames=args.frames),
         model=dict(uv_resolution=args.uv_resolution),
-        train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
+        train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps, batch=args.batch,
                    stage1_points=_point_counts(args.points, "--points"),
                    stage2_points=_point_counts(args.rollout_points, "--rollout-points")),
         evaluation=dict(steps=steps, every=args.start_every, mesh_resolution=args.mesh_resolution),
@@ -283,6 +286,7 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
         raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
                          "pass --force to start over")
     evaluation = config.evaluation
+    mesh = data_mesh()
     gif_name = _gif_sequence(cache)
     every_step = tuple(range(1, evaluation.horizon + 1))
     scores, meshes = {}, []
@@ -297,7 +301,7 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
                     bar.total += len(extra) - len(evaluation.steps)
                 for record in evaluate_sequence(avatar, cache, name, first, stop, evaluation, scan_fractions,
                                                 keep_mesh=lambda start_index, step: start_index == 0,
-                                                extra_steps=extra, progress=bar):
+                                                extra_steps=extra, progress=bar, mesh=mesh):
                     records.append(record)
                     if record.mesh is not None:
                         meshes.append(report.MeshRecord(split, name, record.start, record.step,

@@ -48,6 +48,7 @@ def pytest_configure(config):
 # read the tiny cache, which the experiment's worker already holds when it gets to them.
 WORKER_GROUPS = {
     "test_animate": "experiment", "test_experiment": "experiment", "test_train": "training",
+    "test_sharding": "training",
     "test_data_formats": "full-body", "test_observers": "full-body", "test_synthetic4d": "full-body",
     "test_synthetic_body": "full-body", "test_uv": "full-body",
 }

@@ -1,0 +1,122 @@
+"""Data parallelism on two fake CPU devices (a subprocess: XLA reads the device count once, when
+it starts): the sharded training step and the sharded evaluation rollouts equal their
+single-device forms, and a batch the devices do not divide is refused."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from autoavatar_jax.configs import get_config
+from autoavatar_jax.sharding import check_batch, data_mesh
+
+SCRIPT = textwrap.dedent("""
+    import dataclasses, json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from autoavatar_jax.configs import get_config
+    from autoavatar_jax.evaluate import rollout_inputs, sharded_rollouts, start_frames
+    from autoavatar_jax.data.cache import Cache
+    from autoavatar_jax.model.avatar import Avatar
+    from autoavatar_jax.runs import init_state
+    from autoavatar_jax.sharding import data_mesh, replicate
+    from autoavatar_jax.train import load_training_data, train_step
+
+    config = get_config("quick", method="pose", uv_resolution=16, stage1_points=(64, 64, 32), batch=2)
+    data = load_training_data(sys.argv[1], config)
+    out = {"devices": len(jax.devices())}
+    # Random parameters and a fresh optimiser state: compiling the initialisation would cost
+    # more than the steps under test.
+    rng = np.random.default_rng(0)
+    shapes = jax.eval_shape(lambda: init_state(config, data.context))
+    initial = dataclasses.replace(
+        jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), shapes),
+        params=jax.tree.map(lambda leaf: (0.1 * rng.standard_normal(leaf.shape)).astype(leaf.dtype), shapes.params),
+        key=np.array([0, 7], np.uint32))
+    states = {}
+    for count in (1, 2):
+        mesh = data_mesh(count)
+        state, context, stages = replicate((initial, data.context, data.stages), mesh)
+        state, metrics = train_step(config, 1, mesh)(state, stages[1], context)
+        states[count] = jax.device_get(state.params)
+        out[f"loss_{count}"] = float(metrics["loss"])
+        out[f"finite_{count}"] = bool(metrics["finite"])
+        out[f"param_shardings_{count}"] = sorted({str(leaf.sharding.device_set) for leaf in jax.tree.leaves(state)})
+    out["max_update_difference"] = max(jax.tree.leaves(jax.tree.map(
+        lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()), states[1], states[2])))
+    out["max_update"] = max(jax.tree.leaves(jax.tree.map(
+        lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()), states[1], initial.params)))
+    try:
+        train_step(get_config("quick", method="pose", batch=3), 1, data_mesh(2))
+    except ValueError as error:
+        out["odd_batch_error"] = str(error)
+
+    cache = Cache(sys.argv[1])
+    avatar = Avatar(states[1], data.context, config.model)
+    name, first, stop = cache.split("train")[0]
+    arrays = cache.arrays(name)
+    starts = first + np.arange(3, 6)
+    inputs = rollout_inputs(arrays["poses"], arrays["heights"], starts, config.model, 2)
+    single = sharded_rollouts(avatar, inputs)
+    split = sharded_rollouts(avatar, inputs, data_mesh(2))
+    out["rollout_starts"] = int(split.frames.features.shape[0])
+    out["rollout_difference"] = max(jax.tree.leaves(jax.tree.map(
+        lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max() / max(1.0, np.abs(np.asarray(a)).max())),
+        single.frames, split.frames)))
+    out["rollout_devices"] = sorted({str(leaf.sharding.device_set) for leaf in jax.tree.leaves(split)})
+    print(json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def two_devices(tiny_cache):
+    env = dict(os.environ)
+    # LLVM at -O0 halves XLA's compile time here, and the steps are tiny.
+    env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=2",
+                                 "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"])
+    result = subprocess.run([sys.executable, "-c", SCRIPT, str(tiny_cache)], env=env, capture_output=True,
+                            text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def test_a_sharded_step_equals_the_single_device_step(two_devices):
+    assert two_devices["devices"] == 2
+    assert two_devices["finite_1"] and two_devices["finite_2"]
+    assert two_devices["loss_1"] == pytest.approx(two_devices["loss_2"], rel=1e-5)
+    # Adam's first update is lr g / (|g| + eps), about the learning rate (1e-4) for every
+    # parameter: the two agree to a few percent of it, the rounding of the gradient's
+    # reduction amplified where |g| is near eps.
+    assert two_devices["max_update"] == pytest.approx(1e-4, rel=0.01)
+    assert two_devices["max_update_difference"] < 0.05 * two_devices["max_update"]
+    # The updated state is replicated over both devices, ready for the next step.
+    assert two_devices["param_shardings_2"] == ["{CpuDevice(id=0), CpuDevice(id=1)}"]
+    assert two_devices["param_shardings_1"] == ["{CpuDevice(id=0)}"]
+
+
+def test_an_odd_batch_is_refused_naming_the_devices(two_devices):
+    message = two_devices["odd_batch_error"]
+    assert "train.batch = 3" in message and "2 devices" in message and "--batch" in message
+
+
+def test_sharded_evaluation_starts_equal_the_single_device_rollouts(two_devices):
+    # Three starts over two devices: padded to four, the copy dropped again.
+    assert two_devices["rollout_starts"] == 3
+    # Relative to each field's largest value. XLA:CPU picks its convolution kernels by batch
+    # size, and a UNet of random weights amplifies their rounding: one device's rollouts of 2
+    # and of 4 starts differ by 3e-4 here, while the sharded rollouts equal one device's of the
+    # same per-device batch exactly.
+    assert two_devices["rollout_difference"] < 1e-3
+    assert two_devices["rollout_devices"] == ["{CpuDevice(id=0)}"]
+
+
+def test_one_device_meshes_and_bad_device_counts():
+    mesh = data_mesh()
+    assert mesh.size == 1 and mesh.axis_names == ("batch",)
+    check_batch(3, mesh)
+    with pytest.raises(ValueError, match="between 1 and the 1 visible"):
+        data_mesh(2)
+    with pytest.raises(ValueError, match="train.batch must be >= 1"):
+        get_config("quick", batch=0)
