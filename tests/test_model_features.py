@@ -88,6 +88,23 @@ def test_knn_is_exact():
     np.testing.assert_array_equal(indices[:, 0], distance.argmin(axis=1))
 
 
+def test_knn_takes_the_nearest_blocks_exactly_on_a_surface():
+    # Observers on a sphere and queries along its normals, as the height encoding asks: the k
+    # nearest come from the k blocks of nearest minima, whatever the block boundaries (1003
+    # observers is no multiple of the block size).
+    rng = np.random.default_rng(0)
+    observers = rng.normal(size=(1003, 3))
+    observers /= np.linalg.norm(observers, axis=1, keepdims=True)
+    queries = observers[rng.choice(1003, 400)] * rng.uniform(0.9, 1.1, (400, 1))
+    for k in (1, 8, 20):
+        indices = np.asarray(knn(jnp.asarray(queries, jnp.float32), jnp.asarray(observers, jnp.float32), k))
+        got = np.linalg.norm(observers[indices] - queries[:, None], axis=-1)
+        expected = np.sort(np.linalg.norm(observers[None] - queries[:, None], axis=-1), axis=1)[:, :k]
+        np.testing.assert_allclose(got, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="at least k = 8 observers, got 5"):
+        knn(jnp.zeros((3, 3)), jnp.zeros((5, 3)), 8)
+
+
 @pytest.fixture(scope="module")
 def cloud_decoder():
     """A decoder (paper widths) with random output layers over 64 observers of a 0.2 m cloud;

@@ -6,6 +6,7 @@ MLP pools them with learned soft weights into one signed distance.
 from __future__ import annotations
 
 import functools
+import math
 
 import flax.linen as nn
 import jax
@@ -36,17 +37,37 @@ def _softplus_jvp(beta, threshold, primals, tangents):
 def knn(queries, observers, k: int):
     """Exact k nearest observers of each query. queries (P,3), observers (M,3) ->
     indices (P,k) int32, nearest first. Evaluated in fixed chunks of queries so that the
-    (chunk, M) distance matrix, not (P, M), bounds the memory."""
-    p = queries.shape[0]
+    (chunk, M) distance matrix, not (P, M), bounds the memory.
+
+    A full `top_k` over all M observers costs ten times the distance matrix on XLA:CPU, so the
+    observers are cut into about sqrt(M k) blocks and the k nearest are taken from the k blocks
+    with the nearest block minima. This is exact: the k-th smallest block minimum tau is the
+    distance of an observer, so at least k observers of those blocks lie within tau, and every
+    observer of any other block lies at tau or beyond, its block's minimum being at least tau.
+    """
+    p, m = queries.shape[0], observers.shape[0]
+    if m < k:
+        raise ValueError(f"knn needs at least k = {k} observers, got {m}")
     chunk = min(KNN_CHUNK, p)
     pad = (-p) % chunk
     padded = jnp.concatenate([queries, jnp.zeros((pad, 3), queries.dtype)]).reshape(-1, chunk, 3)
+    size = max(1, round(math.sqrt(m / k)))
+    blocks = -(-m // size)
     squared = jnp.sum(observers**2, axis=-1)
+    # Padding observers sit at infinity, beyond every real one.
+    squared = jnp.concatenate([squared, jnp.full((blocks * size - m,), jnp.inf, squared.dtype)])
+    observers = jnp.concatenate([observers, jnp.zeros((blocks * size - m, 3), observers.dtype)])
 
     def nearest(block):
         # |q|^2 is the same for every observer of a query, so it does not change the ranking.
         distance = squared[None, :] - 2.0 * block @ observers.T
-        return jax.lax.top_k(-distance, k)[1]
+        if blocks <= k:
+            return jax.lax.top_k(-distance, k)[1]
+        grouped = distance.reshape(chunk, blocks, size)
+        chosen = jax.lax.top_k(-grouped.min(axis=-1), k)[1]
+        candidates = jnp.take_along_axis(grouped, chosen[:, :, None], axis=1).reshape(chunk, k * size)
+        best = jax.lax.top_k(-candidates, k)[1]
+        return jnp.take_along_axis(chosen, best // size, axis=1) * size + best % size
 
     indices = jax.lax.map(nearest, jax.lax.stop_gradient(padded))
     return indices.reshape(-1, k)[:p].astype(jnp.int32)
