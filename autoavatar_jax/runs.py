@@ -208,7 +208,7 @@ class RunDir:
 
     def rewind_metrics(self, step: int) -> None:
         """Drops logged steps after `step`: they are recomputed on resume, never repeated."""
-        if self.metrics_path.exists():
+        if self.metrics_path.exists() and jax.process_index() == 0:
             kept = [line for line in self.metrics_path.read_text().splitlines()
                     if line and json.loads(line)["step"] <= step]
             files.write_text(self.metrics_path, "".join(line + "\n" for line in kept))

@@ -3,7 +3,8 @@ with ground-truth height histories, stage 2 on rollouts that re-encode their own
 
 python -m autoavatar_jax.train --cache CACHE --out RUN --preset quick|paper
     --method ours|pose|pose_dpose|pose_tcn [--stage1-steps N] [--stage2-steps M] [--resume]
-    [--differentiable-rollout] [--tensorboard] [--batch B] [--devices D] [--distributed]
+    [--differentiable-rollout] [--tensorboard] [--batch B] [--devices D]
+    [--distributed [--coordinator HOST:PORT --num-processes N --process-id I]]
 
 The run directory's layout is `runs`': the whole configuration, metrics.jsonl (and TensorBoard
 events when tensorboardX is installed), and orbax checkpoints written atomically every
@@ -248,6 +249,10 @@ def main(argv=None) -> int:
     parser.add_argument("--devices", type=int, default=None, help="devices to train on (default: every visible one)")
     parser.add_argument("--distributed", action="store_true",
                         help="call jax.distributed.initialize() first: one process per host, every host's devices")
+    parser.add_argument("--coordinator", default=None,
+                        help="with --distributed: host:port of process 0 (auto-detected on SLURM and Open MPI)")
+    parser.add_argument("--num-processes", type=int, default=None, help="with --distributed: processes in all")
+    parser.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's index")
     parser.add_argument("--differentiable-rollout", action="store_true",
                         help="back-propagate through the height encoding of the rollout")
     parser.add_argument("--tensorboard", action="store_true", default=None,
@@ -256,7 +261,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.distributed:
-        jax.distributed.initialize()
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     try:
         config = get_config(
             args.preset, method=args.method, uv_resolution=args.uv_resolution,

@@ -43,7 +43,8 @@ SCRIPT = textwrap.dedent("""
         states[count] = jax.device_get(state.params)
         out[f"loss_{count}"] = float(metrics["loss"])
         out[f"finite_{count}"] = bool(metrics["finite"])
-        out[f"param_shardings_{count}"] = sorted({str(leaf.sharding.device_set) for leaf in jax.tree.leaves(state)})
+        out[f"param_devices_{count}"] = sorted({tuple(sorted(d.id for d in leaf.sharding.device_set))
+                                               for leaf in jax.tree.leaves(state)})
     out["max_update_difference"] = max(jax.tree.leaves(jax.tree.map(
         lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()), states[1], states[2])))
     out["max_update"] = max(jax.tree.leaves(jax.tree.map(
@@ -65,7 +66,8 @@ SCRIPT = textwrap.dedent("""
     out["rollout_difference"] = max(jax.tree.leaves(jax.tree.map(
         lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max() / max(1.0, np.abs(np.asarray(a)).max())),
         single.frames, split.frames)))
-    out["rollout_devices"] = sorted({str(leaf.sharding.device_set) for leaf in jax.tree.leaves(split)})
+    out["rollout_devices"] = sorted({tuple(sorted(d.id for d in leaf.sharding.device_set))
+                                     for leaf in jax.tree.leaves(split)})
     print(json.dumps(out))
 """)
 
@@ -92,8 +94,8 @@ def test_a_sharded_step_equals_the_single_device_step(two_devices):
     assert two_devices["max_update"] == pytest.approx(1e-4, rel=0.01)
     assert two_devices["max_update_difference"] < 0.05 * two_devices["max_update"]
     # The updated state is replicated over both devices, ready for the next step.
-    assert two_devices["param_shardings_2"] == ["{CpuDevice(id=0), CpuDevice(id=1)}"]
-    assert two_devices["param_shardings_1"] == ["{CpuDevice(id=0)}"]
+    assert two_devices["param_devices_2"] == [[0, 1]]
+    assert two_devices["param_devices_1"] == [[0]]
 
 
 def test_an_odd_batch_is_refused_naming_the_devices(two_devices):
@@ -109,7 +111,7 @@ def test_sharded_evaluation_starts_equal_the_single_device_rollouts(two_devices)
     # and of 4 starts differ by 3e-4 here, while the sharded rollouts equal one device's of the
     # same per-device batch exactly.
     assert two_devices["rollout_difference"] < 1e-3
-    assert two_devices["rollout_devices"] == ["{CpuDevice(id=0)}"]
+    assert two_devices["rollout_devices"] == [[0]]
 
 
 def test_one_device_meshes_and_bad_device_counts():

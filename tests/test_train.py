@@ -308,7 +308,7 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
     monkeypatch.setattr(train_module, "train", record)
     argv = ["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "pose", "--surface-weight", "7.5",
             "--learning-rate", "3e-4", "--finetune-learning-rate", "2e-6", "--stage1-steps", "5", "--seed", "3",
-            "--uv-resolution", "32", "--differentiable-rollout", "--quiet"]
+            "--uv-resolution", "32", "--differentiable-rollout", "--batch", "2", "--devices", "1", "--quiet"]
     assert train_module.main(argv) == 0
     config = seen["config"]
     assert isinstance(config, ExperimentConfig) and config.preset == "quick"
@@ -320,7 +320,8 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
     # Everything not given is the preset's.
     assert config == get_config("quick", model=dict(method="pose", uv_resolution=32), train=dict(
         stage1_steps=5, seed=3, learning_rate=3e-4, finetune_learning_rate=2e-6, differentiable_rollout=True,
-        loss_weights=LossWeights(surface=7.5)))
+        loss_weights=LossWeights(surface=7.5), batch=2))
+    assert seen["devices"] == 1
     assert (seen["cache"], seen["out"]) == (tmp_path, tmp_path / "run")
     assert not seen["resume"] and not seen["show_progress"]
     assert seen["tensorboard"] is None  # tensorboardX decides
@@ -328,7 +329,7 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
 
     assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--tensorboard",
                               "--resume", "--preset", "paper"]) == 0
-    assert seen["tensorboard"] is True and seen["resume"] and seen["show_progress"]
+    assert seen["tensorboard"] is True and seen["resume"] and seen["show_progress"] and seen["devices"] is None
     assert seen["config"] == get_config("paper")
     assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "snarf"]) == 2
     assert "error: unknown method 'snarf'" in capsys.readouterr().err
@@ -421,7 +422,11 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
         return dot(differentiable, direction), dot(detached, direction), finite
 
     differentiable, detached, finite = (float(v) for v in directional(params))
-    np.testing.assert_allclose(differentiable, finite, rtol=2e-2)
+    # The root find stops at 4 iterations or a 10 um bracket, so the loss is smooth only to a
+    # few percent at this scale: on one CPU the central differences at eps 3e-5, 1e-4 and 3e-4
+    # gave 1.099, 1.188 and 1.159 against the implicit gradient's 1.148. The check that
+    # matters is the next one: the two gradients differ by 2.5 there.
+    np.testing.assert_allclose(differentiable, finite, rtol=5e-2)
     assert abs(differentiable - finite) < 0.1 * abs(differentiable - detached), (differentiable, detached, finite)
 
 
