@@ -25,17 +25,9 @@ import numpy as np
 from evaluation_cost import _timed
 from train_step import stand_in_caches, time_stage
 
+from autoavatar_jax import evaluate
 from autoavatar_jax.configs import get_config
 from autoavatar_jax.data.cache import Cache
-from autoavatar_jax.evaluate import (
-    frame_at,
-    frame_mesh,
-    inside_test,
-    reads_before,
-    rollout_inputs,
-    rollouts,
-    start_frames,
-)
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.runs import init_state, load_run
@@ -76,15 +68,16 @@ def main():
     settings = config.evaluation
     name = cache.split("extrapolation")[0][0]
     arrays = cache.arrays(name)
-    start = int(start_frames(len(arrays["poses"]), reads_before(config.model), settings.horizon, settings.every)[0])
-    inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
-                            config.model, settings.horizon)
-    result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs), 2)
-    frame = frame_at(result, 0, 8)
-    mesh, mesh_first, mesh_seconds = _timed(lambda: frame_mesh(avatar, frame, settings), 2)
+    starts = evaluate.start_frames(len(arrays["poses"]), evaluate.reads_before(config.model), settings.horizon,
+                                   settings.every)
+    inputs = evaluate.rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts[:1],
+                                     config.model, settings.horizon)
+    result, rollout_first, rollout_seconds = _timed(lambda: evaluate.rollouts(avatar, inputs), 2)
+    frame = evaluate.frame_at(result, 0, 8)
+    mesh, mesh_first, mesh_seconds = _timed(lambda: evaluate.frame_mesh(avatar, frame, settings), 2)
     offsets = jnp.asarray(cube_offsets(settings.seed, settings.cube_points, settings.cube_size), jnp.float32)
     points = (frame.vertices[:, None, :] + offsets[None]).reshape(-1, 3)
-    _, inside_first, inside_seconds = _timed(lambda: inside_test(avatar, frame, points), 2)
+    _, inside_first, inside_seconds = _timed(lambda: evaluate.inside_test(avatar, frame, points), 2)
     # A start meshes and scores every reported step and tests the inside of the frames around them.
     start_seconds = (rollout_seconds + len(settings.steps) * mesh_seconds
                      + len(settings.inside_steps) * inside_seconds)
