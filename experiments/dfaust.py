@@ -79,7 +79,9 @@ def parse_args(argv=None):
     parser.add_argument("--rollout-points", type=str, default=None,
                         help="override the preset's stage 2 point counts per rollout step")
     parser.add_argument("--batch", type=int, default=None,
-                        help="training windows per step (default 1, the paper's), split over every visible device")
+                        help="training windows per step (default 1, the paper's), split over the devices")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="devices to train and evaluate on (default: every visible one)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser.parse_args(argv)
 
@@ -220,7 +222,7 @@ def run(args) -> int:
     for method in methods:
         started = time.perf_counter()
         print(f"[3/{NUM_STAGES}] training {method}", flush=True)
-        if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show):
+        if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show, args.devices):
             timed(f"training {method}", started)
 
     evaluation = config.evaluation
@@ -238,7 +240,7 @@ def run(args) -> int:
         if registrations is not None and scan_fractions is None:
             offsets = cube_offsets(evaluation.seed, evaluation.cube_points, evaluation.cube_size)
             scan_fractions = ScanFractions(cache, registrations, offsets)
-        _evaluate_method(cache, out, config.with_method(method), scan_fractions, show)
+        _evaluate_method(cache, out, config.with_method(method), scan_fractions, show, args.devices)
         timed(f"evaluation {method}", started)
 
     started = time.perf_counter()
@@ -259,7 +261,8 @@ def run(args) -> int:
     return 0
 
 
-def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume: bool, show: bool) -> bool:
+def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume: bool, show: bool,
+                  devices: int | None = None) -> bool:
     """Trains one method unless its run is finished; True when it trained."""
     run = RunDir(run_dir)
     if run.exists():
@@ -270,12 +273,13 @@ def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume:
         if not resume:
             raise ValueError(f"the training of {config.model.method} in {run_dir} stopped at step {step} of "
                              f"{config.train.total_steps}; pass --resume to continue it")
-    state = train(cache, run_dir, config, resume=resume, show_progress=show)
+    state = train(cache, run_dir, config, resume=resume, show_progress=show, devices=devices)
     print(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
     return True
 
 
-def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fractions, show: bool) -> None:
+def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fractions, show: bool,
+                     devices: int | None = None) -> None:
     """Scores one method on both sets; writes eval/<method>.json and the meshes of the renders:
     the first start of every sequence at the reported steps, and every step of the first
     extrapolation start (the GIF), all from the evaluation's own rollouts."""
@@ -286,7 +290,7 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
         raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
                          "pass --force to start over")
     evaluation = config.evaluation
-    mesh = data_mesh()
+    mesh = data_mesh(devices)
     gif_name = _gif_sequence(cache)
     every_step = tuple(range(1, evaluation.horizon + 1))
     scores, meshes = {}, []
