@@ -26,6 +26,7 @@ from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_js
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.model.autoavatar import AutoAvatar, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar
+from autoavatar_jax.sharding import is_main_process
 
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
@@ -196,7 +197,7 @@ class RunDir:
                 raise ValueError(f"{self.path} belongs to another configuration: " + "; ".join(differences))
             if not resume:
                 raise ValueError(f"{self.path} already holds a run; pass --resume to continue it or use another --out")
-        if jax.process_index() == 0:
+        if is_main_process():
             files.write_json(self.config_path, record)
 
     def checkpoints(self) -> Checkpoints:
@@ -208,7 +209,7 @@ class RunDir:
 
     def rewind_metrics(self, step: int) -> None:
         """Drops logged steps after `step`: they are recomputed on resume, never repeated."""
-        if self.metrics_path.exists() and jax.process_index() == 0:
+        if self.metrics_path.exists() and is_main_process():
             kept = [line for line in self.metrics_path.read_text().splitlines()
                     if line and json.loads(line)["step"] <= step]
             files.write_text(self.metrics_path, "".join(line + "\n" for line in kept))
@@ -248,8 +249,7 @@ class MetricsLog:
 
     def __init__(self, run: RunDir, tensorboard: bool | None = None, resumed_at: int | None = None):
         self.writer = self.file = None
-        # Every process of a multi-host run computes the same metrics; the first one logs them.
-        if jax.process_index() != 0:
+        if not is_main_process():
             return
         if tensorboard is not False:
             try:

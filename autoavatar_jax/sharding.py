@@ -19,6 +19,12 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 BATCH_AXIS = "batch"
 
 
+def is_main_process() -> bool:
+    """Whether this process writes a run's files: the first one of a multi-host run (every
+    process computes the same metrics), the only one otherwise."""
+    return jax.process_index() == 0
+
+
 def data_mesh(devices: int | None = None) -> Mesh:
     """A one-axis mesh over the first `devices` of `jax.devices()` (default: all of them)."""
     available = jax.devices()

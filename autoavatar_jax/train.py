@@ -34,7 +34,7 @@ from autoavatar_jax.model.autoavatar import METHODS, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, rollout
 from autoavatar_jax.model.losses import LossWeights, igr_loss
 from autoavatar_jax.runs import MetricsLog, RunDir, TrainState, init_state, make_optimizer, run_record
-from autoavatar_jax.sharding import BATCH_AXIS, check_batch, data_mesh, replicate
+from autoavatar_jax.sharding import BATCH_AXIS, check_batch, data_mesh, is_main_process, replicate
 
 
 def _frame_loss(avatar: Avatar, window, weights: LossWeights, frame, r):
@@ -209,7 +209,7 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
         last_step = start
         with MetricsLog(run, tensorboard, resumed_at=start if start else None) as log, \
                 tqdm(total=total, initial=start, desc=f"train {config.model.method}", unit="step",
-                     disable=not show_progress or jax.process_index() != 0) as bar:
+                     disable=not show_progress or not is_main_process()) as bar:
             for step in range(start, stop):
                 stage = 1 if step < train_config.stage1_steps else 2
                 state, metrics = steps[stage](state, stages[stage], context)
