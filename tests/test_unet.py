@@ -16,6 +16,8 @@ from autoavatar_jax.model.unet import (
     PoseCompressor,
     UNet,
     UntiedConv,
+    add_untied_bias,
+    conv_nhwc,
     count_params,
     upsample2x,
 )
@@ -356,3 +358,35 @@ def test_unet_values_match_an_independent_forward(tiny):
     expected = _numpy_unet(as_numpy, np.asarray(x[0], np.float64))
     assert np.std(expected) > 0.05 and np.median(np.abs(expected)) < 0.8  # neither flat nor saturated
     np.testing.assert_allclose(y, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("kernel, stride, padding", [
+    (3, 1, ((1, 1), (1, 1))), (3, 2, ((1, 1), (1, 1))), (1, 2, "VALID"), (1, 1, ((0, 0), (0, 0))),
+])
+def test_conv_nhwc_matches_xla_convolution_and_its_gradients(kernel, stride, padding):
+    """The matrix-product convolution and its hand-written weight gradient equal XLA's
+    convolution differentiated by JAX, for a batch of 2 odd-sized maps."""
+    kx, kw, kg = jax.random.split(KEY, 3)
+    x = jax.random.normal(kx, (2, 9, 7, 5))
+    w = jax.random.normal(kw, (kernel, kernel, 5, 6))
+
+    def reference(x, w):
+        return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    ours = lambda x, w: conv_nhwc(x, w, (stride, stride), padding)  # noqa: E731
+    expected = reference(x, w)
+    np.testing.assert_allclose(ours(x, w), expected, rtol=1e-5, atol=1e-5)
+    cotangent = jax.random.normal(kg, expected.shape)
+    got = jax.vjp(ours, x, w)[1](cotangent)
+    want = jax.vjp(reference, x, w)[1](cotangent)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_untied_bias_gradient_sums_every_leading_axis():
+    y = jnp.zeros((3, 2, 4, 4, 5))
+    bias = jnp.zeros((4, 4, 5))
+    cotangent = jax.random.normal(KEY, y.shape)
+    dy, dbias = jax.vjp(add_untied_bias, y, bias)[1](cotangent)
+    np.testing.assert_array_equal(dy, cotangent)
+    np.testing.assert_allclose(dbias, cotangent.sum(axis=(0, 1)), rtol=1e-6, atol=1e-6)

@@ -58,6 +58,7 @@ again, so the output is ``(H, W, C_out)``).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -118,6 +119,79 @@ def upsample2x(x: Array) -> Array:
     return _up2_axis(_up2_axis(x, 1), 2)
 
 
+_NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+def _sum_leading(x: Array, ndim: int) -> Array:
+    """x summed over all but its last ndim axes, as a chain of additions: XLA:CPU's library
+    reduction over a short leading axis runs at a twentieth of this loop's speed (3 maps of
+    128x128x98: 114 ms)."""
+    rows = x.reshape((-1,) + x.shape[x.ndim - ndim :])
+    return functools.reduce(jnp.add, list(rows)) if rows.shape[0] <= 16 else rows.sum(axis=0)
+
+
+@jax.custom_vjp
+def add_untied_bias(y: Array, bias: Array) -> Array:
+    """y (...,H,W,C) + bias (H,W,C), the bias's gradient summed by `_sum_leading`."""
+    return y + bias
+
+
+add_untied_bias.defvjp(lambda y, bias: (y + bias, None), lambda _, g: (g, _sum_leading(g, 3)))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv(x: Array, kernel: Array, strides: tuple, padding: tuple) -> Array:
+    return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC)
+
+
+def _conv_fwd(x, kernel, strides, padding):
+    return _conv(x, kernel, strides, padding), (x, kernel)
+
+
+def _conv_bwd(strides, padding, residuals, cotangent):
+    x, kernel = residuals
+    _, input_pullback = jax.vjp(
+        lambda x: jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC), x
+    )
+    (input_gradient,) = input_pullback(cotangent)
+    padded = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
+    (sh, sw), (ho, wo) = strides, cotangent.shape[1:3]
+    rows = cotangent.reshape(-1, cotangent.shape[-1])
+    taps = [
+        [
+            padded[:, i : i + sh * (ho - 1) + 1 : sh, j : j + sw * (wo - 1) + 1 : sw].reshape(-1, x.shape[-1]).T @ rows
+            for j in range(kernel.shape[1])
+        ]
+        for i in range(kernel.shape[0])
+    ]
+    return input_gradient, jnp.stack([jnp.stack(row) for row in taps]).astype(kernel.dtype)
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def conv_nhwc(x: Array, kernel: Array, strides, padding, *, lhs_dilation=None, rhs_dilation=None,
+              dimension_numbers=None, feature_group_count=1, precision=None) -> Array:
+    """A dense NHWC / HWIO convolution, x (B,H,W,I) * kernel (kh,kw,I,O) -> (B,H',W',O), in
+    the form XLA:CPU runs fastest: a 1x1 kernel as one matrix product over the (strided)
+    texels, a larger one as XLA's convolution whose weight gradient is one (I x O) matrix
+    product per kernel tap over the shifted input. XLA:CPU's own weight-gradient convolution
+    runs at a third of its forward convolution's rate (3x3, 131 -> 131 channels at 128x128:
+    0.33 s against 0.09 s forward; the products take 0.15 s), and its 1x1 convolutions at a
+    quarter of a matrix product's. Called by `nn.Conv` (its `conv_general_dilated` hook), so
+    the parameters are those of an ordinary flax convolution; reverse-mode differentiable."""
+    if (lhs_dilation not in (None, (1, 1)) or rhs_dilation not in (None, (1, 1)) or feature_group_count != 1
+            or precision is not None):
+        raise ValueError("conv_nhwc supports only undilated, ungrouped convolutions at default precision")
+    del dimension_numbers  # flax's NHWC / HWIO numbering, the only one nn.Conv builds for 2-D inputs
+    if isinstance(padding, str):
+        padding = jax.lax.padtype_to_pads(x.shape[1:3], kernel.shape[:2], strides, padding)
+    strides, padding = tuple(strides), tuple(tuple(p) for p in padding)
+    if kernel.shape[:2] == (1, 1) and padding == ((0, 0), (0, 0)):
+        return x[:, :: strides[0], :: strides[1]] @ kernel[0, 0]
+    return _conv(x, kernel, strides, padding)
+
+
 def _leaky(x: Array) -> Array:
     return nn.leaky_relu(x, negative_slope=LEAKY_SLOPE)
 
@@ -159,12 +233,13 @@ class UntiedConv(nn.Module):
             padding=((pad, pad), (pad, pad)),
             use_bias=False,
             kernel_init=self.kernel_init,
+            conv_general_dilated=conv_nhwc,
             name="conv",
         )(x)
         h_out, w_out = -(-x.shape[-3] // s), -(-x.shape[-2] // s)
         assert y.shape[-3:-1] == (h_out, w_out), (y.shape, h_out, w_out)
         bias = self.param("bias", self.bias_init, (h_out, w_out, self.features), y.dtype)
-        return y + bias
+        return add_untied_bias(y, bias)
 
 
 class Block(nn.Module):
@@ -210,6 +285,7 @@ class Block(nn.Module):
             padding="VALID",
             use_bias=False,
             kernel_init=torch_conv_kernel_init,
+            conv_general_dilated=conv_nhwc,
             name="skip",
         )(x)
         return h + skip
@@ -277,6 +353,7 @@ class UNet(nn.Module):
             use_bias=True,
             kernel_init=nn.initializers.zeros_init(),
             bias_init=nn.initializers.zeros_init(),
+            conv_general_dilated=conv_nhwc,
             name="out_conv",
         )(y)
         return jnp.tanh(y)
