@@ -108,9 +108,10 @@ def test_sharded_evaluation_starts_equal_the_single_device_rollouts(two_devices)
     assert two_devices["rollout_starts"] == 3
     # Relative to each field's largest value. XLA:CPU picks its convolution kernels by batch
     # size, and a UNet of random weights amplifies their rounding: one device's rollouts of 2
-    # and of 4 starts differ by 3e-4 here, while the sharded rollouts equal one device's of the
-    # same per-device batch exactly.
-    assert two_devices["rollout_difference"] < 1e-3
+    # and of 4 starts differed by 3e-4 to 1.3e-3, depending on the weights the step before
+    # produced, while the sharded rollouts equal one device's of the same per-device batch
+    # exactly. A start sent to the wrong device or dropped differs by order 1.
+    assert two_devices["rollout_difference"] < 3e-3
     assert two_devices["rollout_devices"] == [[0]]
 
 

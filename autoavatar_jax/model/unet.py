@@ -156,15 +156,19 @@ def _conv_bwd(strides, padding, residuals, cotangent):
     (input_gradient,) = input_pullback(cotangent)
     padded = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
     (sh, sw), (ho, wo) = strides, cotangent.shape[1:3]
+    kh, kw = kernel.shape[:2]
     rows = cotangent.reshape(-1, cotangent.shape[-1])
-    taps = [
-        [
-            padded[:, i : i + sh * (ho - 1) + 1 : sh, j : j + sw * (wo - 1) + 1 : sw].reshape(-1, x.shape[-1]).T @ rows
-            for j in range(kernel.shape[1])
-        ]
-        for i in range(kernel.shape[0])
-    ]
-    return input_gradient, jnp.stack([jnp.stack(row) for row in taps]).astype(kernel.dtype)
+    window = (x.shape[0], sh * (ho - 1) + 1, sw * (wo - 1) + 1, x.shape[-1])
+
+    def tap(index):
+        # One traced body for every tap: unrolled, the 9 products of each 3x3 convolution
+        # doubled the UNet's compile time.
+        start = (0, index // kw, index % kw, 0)
+        shifted = jax.lax.dynamic_slice(padded, start, window)[:, ::sh, ::sw]
+        return shifted.reshape(-1, x.shape[-1]).T @ rows
+
+    taps = jax.lax.map(tap, jnp.arange(kh * kw))
+    return input_gradient, taps.reshape(kernel.shape).astype(kernel.dtype)
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
@@ -172,13 +176,13 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 
 def conv_nhwc(x: Array, kernel: Array, strides, padding, *, lhs_dilation=None, rhs_dilation=None,
               dimension_numbers=None, feature_group_count=1, precision=None) -> Array:
-    """A dense NHWC / HWIO convolution, x (B,H,W,I) * kernel (kh,kw,I,O) -> (B,H',W',O), in
-    the form XLA:CPU runs fastest: a 1x1 kernel as one matrix product over the (strided)
-    texels, a larger one as XLA's convolution whose weight gradient is one (I x O) matrix
-    product per kernel tap over the shifted input. XLA:CPU's own weight-gradient convolution
-    runs at a third of its forward convolution's rate (3x3, 131 -> 131 channels at 128x128:
-    0.33 s against 0.09 s forward; the products take 0.15 s), and its 1x1 convolutions at a
-    quarter of a matrix product's. Called by `nn.Conv` (its `conv_general_dilated` hook), so
+    """A dense NHWC / HWIO convolution, x (B,H,W,I) * kernel (kh,kw,I,O) -> (B,H',W',O): XLA's
+    convolution and input gradient, with the weight gradient as one (I x O) matrix product per
+    kernel tap over the shifted input. XLA:CPU's own weight-gradient convolution runs at a
+    third of its forward convolution's rate (3x3, 131 -> 131 channels at 128x128: 0.33 s
+    against 0.09 s forward); the products take 0.15 s. (A 1x1 forward written as a matrix
+    product was faster still, but its gradient came out wrong under a batch sharded over two
+    devices, tests/test_sharding.py.) Called by `nn.Conv` (its `conv_general_dilated` hook), so
     the parameters are those of an ordinary flax convolution; reverse-mode differentiable."""
     if (lhs_dilation not in (None, (1, 1)) or rhs_dilation not in (None, (1, 1)) or feature_group_count != 1
             or precision is not None):
@@ -186,10 +190,7 @@ def conv_nhwc(x: Array, kernel: Array, strides, padding, *, lhs_dilation=None, r
     del dimension_numbers  # flax's NHWC / HWIO numbering, the only one nn.Conv builds for 2-D inputs
     if isinstance(padding, str):
         padding = jax.lax.padtype_to_pads(x.shape[1:3], kernel.shape[:2], strides, padding)
-    strides, padding = tuple(strides), tuple(tuple(p) for p in padding)
-    if kernel.shape[:2] == (1, 1) and padding == ((0, 0), (0, 0)):
-        return x[:, :: strides[0], :: strides[1]] @ kernel[0, 0]
-    return _conv(x, kernel, strides, padding)
+    return _conv(x, kernel, tuple(strides), tuple(tuple(p) for p in padding))
 
 
 def _leaky(x: Array) -> Array:
