@@ -139,9 +139,11 @@ def add_untied_bias(y: Array, bias: Array) -> Array:
 add_untied_bias.defvjp(lambda y, bias: (y + bias, None), lambda _, g: (g, _sum_leading(g, 3)))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _conv(x: Array, kernel: Array, strides: tuple, padding: tuple) -> Array:
+def _xla_conv(x: Array, kernel: Array, strides: tuple, padding: tuple) -> Array:
     return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC)
+
+
+_conv = functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))(_xla_conv)
 
 
 def _conv_fwd(x, kernel, strides, padding):
@@ -150,9 +152,7 @@ def _conv_fwd(x, kernel, strides, padding):
 
 def _conv_bwd(strides, padding, residuals, cotangent):
     x, kernel = residuals
-    _, input_pullback = jax.vjp(
-        lambda x: jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC), x
-    )
+    _, input_pullback = jax.vjp(lambda x: _xla_conv(x, kernel, strides, padding), x)
     (input_gradient,) = input_pullback(cotangent)
     padded = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
     (sh, sw), (ho, wo) = strides, cotangent.shape[1:3]
