@@ -60,8 +60,12 @@ SCRIPT = textwrap.dedent("""
     arrays = cache.arrays(name)
     starts = first + np.arange(3, 6)
     inputs = rollout_inputs(arrays["poses"], arrays["heights"], starts, config.model, 2)
-    single = sharded_rollouts(avatar, inputs)
     split = sharded_rollouts(avatar, inputs, data_mesh(2))
+    # Each device rolls out two of the starts padded to four (the last one repeated): one
+    # device's rollouts of those same pairs.
+    pairs = [jax.tree.map(lambda x: x[0:2], inputs), jax.tree.map(lambda x: x[np.array([2, 2])], inputs)]
+    single = jax.tree.map(lambda *parts: np.concatenate(parts)[:3],
+                          *[jax.device_get(sharded_rollouts(avatar, pair)) for pair in pairs])
     out["rollout_starts"] = int(split.frames.features.shape[0])
     out["rollout_difference"] = max(jax.tree.leaves(jax.tree.map(
         lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max() / max(1.0, np.abs(np.asarray(a)).max())),
@@ -106,12 +110,11 @@ def test_an_odd_batch_is_refused_naming_the_devices(two_devices):
 def test_sharded_evaluation_starts_equal_the_single_device_rollouts(two_devices):
     # Three starts over two devices: padded to four, the copy dropped again.
     assert two_devices["rollout_starts"] == 3
-    # Relative to each field's largest value. XLA:CPU picks its convolution kernels by batch
-    # size, and a UNet of random weights amplifies their rounding: one device's rollouts of 2
-    # and of 4 starts differed by 3e-4 to 1.3e-3, depending on the weights the step before
-    # produced, while the sharded rollouts equal one device's of the same per-device batch
-    # exactly. A start sent to the wrong device or dropped differs by order 1.
-    assert two_devices["rollout_difference"] < 3e-3
+    # Against one device's rollouts at the same per-device batch: XLA:CPU picks its convolution
+    # kernels by batch size, and a UNet of random weights amplifies their rounding to 1e-3
+    # between batches of 2 and 4. At equal batch only float reassociation is left; a start sent
+    # to the wrong device or dropped differs by order 1.
+    assert two_devices["rollout_difference"] < 1e-5
     assert two_devices["rollout_devices"] == [[0]]
 
 
