@@ -30,6 +30,7 @@ from tqdm import tqdm
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, get_config
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import DeviceCache, PointCounts, load_device_cache, sample_window, with_rollout
+from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.model.autoavatar import METHODS, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, rollout
 from autoavatar_jax.model.losses import LossWeights, igr_loss
@@ -260,6 +261,7 @@ def main(argv=None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    keep_freed_host_memory()
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     try:

@@ -1,7 +1,7 @@
 """The project's jitted stage-1 step beside the same step in eager PyTorch, as JSON.
 
 python benchmarks/compare_pytorch.py --cache CACHE [--configs 64:2000,2000,500 ...] [--steps 3]
-    [--method ours]
+    [--method ours] [--default-allocator]
 
 CPU torch comes with the `bench` extra (python -m pip install -e '.[bench]').
 
@@ -19,7 +19,9 @@ Each configuration is UV resolution : surface,perturbed,uniform points. Printed 
 configuration: seconds per step of each (the median of --steps steps after two warm-up steps,
 the two timed alternately, since step times on a shared machine drift by tens of percent),
 the ratio (PyTorch / project), the project step's FLOPs from XLA's cost analysis, and the
-achieved fraction of this machine's f32 matmul peak, measured in the same run.
+achieved fraction of this machine's f32 matmul peak, measured in the same run. Both steps run
+in one process, so `autoavatar_jax.host.keep_freed_host_memory` (which the project's commands
+apply) serves PyTorch's allocations too; --default-allocator times both without it.
 """
 
 from __future__ import annotations
@@ -28,7 +30,14 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
+
+from autoavatar_jax.host import keep_freed_host_memory
+
+# Before torch is imported: its threads take allocator arenas as they start, and those keep
+# the default behaviour.
+HOST_ALLOCATOR = "default" if "--default-allocator" in sys.argv or not keep_freed_host_memory() else "kept"
 
 import jax
 import jax.numpy as jnp
@@ -241,6 +250,8 @@ def main():
                         help="UV:surface,perturbed,uniform per configuration")
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--sequences", type=int, default=2)
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")
     args = parser.parse_args()
     threads = os.cpu_count()
     torch.set_num_threads(threads)
@@ -282,7 +293,8 @@ def main():
         print(json.dumps(entry), flush=True)
         results.append(entry)
     print(json.dumps({"device": str(jax.devices()[0]), "cpu": platform.processor() or platform.machine(),
-                      "threads": threads, "jax": jax.__version__, "torch": torch.__version__,
+                      "threads": threads, "host_allocator": HOST_ALLOCATOR, "jax": jax.__version__,
+                      "torch": torch.__version__,
                       "matmul_peak_gflops": round(peak / 1e9, 1), "results": results}, indent=1))
 
 

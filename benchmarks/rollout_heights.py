@@ -22,6 +22,7 @@ import numpy as np
 
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import height_errors, reads_before, rollout_inputs, rollouts, start_frames
+from autoavatar_jax.host import apply_allocator_choice
 from autoavatar_jax.runs import load_run
 
 
@@ -37,9 +38,12 @@ def main():
     parser.add_argument("--runs", nargs="+", required=True)
     parser.add_argument("--horizon", type=int, default=4)
     parser.add_argument("--max-starts", type=int, default=4)
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")
     args = parser.parse_args()
+    allocator = apply_allocator_choice(args.default_allocator)
     cache = Cache(args.cache)
-    report = {}
+    report = {"host_allocator": allocator}
     for run in args.runs:
         avatar, config = load_run(run, cache)
         model = avatar.config
