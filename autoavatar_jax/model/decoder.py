@@ -36,8 +36,8 @@ def _softplus_jvp(beta, threshold, primals, tangents):
 
 def knn(queries, observers, k: int):
     """Exact k nearest observers of each query. queries (P,3), observers (M,3) ->
-    indices (P,k) int32, nearest first. Evaluated in fixed chunks of queries so that the
-    (chunk, M) distance matrix, not (P, M), bounds the memory.
+    indices (P,k) int32, nearest first. Evaluated in equal chunks of at most KNN_CHUNK queries
+    so that the (chunk, M) distance matrix, not (P, M), bounds the memory.
 
     A full `top_k` over all M observers costs ten times the distance matrix on XLA:CPU, so the
     observers are cut into about sqrt(M k) blocks and the k nearest are taken from the k blocks
@@ -48,9 +48,10 @@ def knn(queries, observers, k: int):
     p, m = queries.shape[0], observers.shape[0]
     if m < k:
         raise ValueError(f"knn needs at least k = {k} observers, got {m}")
-    chunk = min(KNN_CHUNK, p)
-    pad = (-p) % chunk
-    padded = jnp.concatenate([queries, jnp.zeros((pad, 3), queries.dtype)]).reshape(-1, chunk, 3)
+    # Equal chunks: 4500 queries are two of 2250, not 4096 and 4096 of padding.
+    chunks = -(-p // KNN_CHUNK)
+    chunk = -(-p // chunks)
+    padded = jnp.concatenate([queries, jnp.zeros((chunks * chunk - p, 3), queries.dtype)]).reshape(chunks, chunk, 3)
     size = max(1, round(math.sqrt(m / k)))
     blocks = -(-m // size)
     squared = jnp.sum(observers**2, axis=-1)
