@@ -1,14 +1,14 @@
 """Process-wide settings of the host's memory allocator, applied by the command-line entry
-points (`experiments.dfaust`, `autoavatar_jax.train`, the benchmarks and the tests) before
-any computation.
+points (the `experiments` package as it loads, `autoavatar_jax.train`'s main, the benchmarks
+and the tests) before numpy and XLA start their threads.
 
 XLA:CPU allocates every program's temporaries afresh on each call, from the threads that run
 it. glibc serves such large blocks from `mmap` or from per-thread arenas and hands them back to
 the kernel when they are freed, so every step touches its hundreds of megabytes of
-temporaries as new pages; where a page fault is expensive (5 us a page in a virtual machine
-that returns freed pages to its host, against about 0.2 us on bare metal), that is a third of
-a CPU training step. One arena grown by `sbrk` and never trimmed keeps those pages mapped from
-one step to the next.
+temporaries as new pages; where a page fault is expensive (5.2 us a page in the virtual
+machines this project is tested on, which return freed pages to their host), that was a third
+of a CPU training step. One arena grown by `sbrk` and never trimmed keeps those pages mapped
+from one step to the next.
 """
 
 from __future__ import annotations
@@ -26,8 +26,10 @@ _SETTINGS = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, -1), (_M_T
 def keep_freed_host_memory() -> bool:
     """Tells glibc's allocator to keep freed memory mapped for reuse (one arena, no `mmap`
     blocks, no trimming). Returns whether it applied: False off Linux or without glibc. The
-    process's resident memory then stays at its peak. Call it before the first JAX
-    computation: threads that have already allocated keep their arenas."""
+    process's resident memory then stays at its peak. Call it before numpy or jax is
+    imported: threads that have already allocated keep their arenas (after those imports a
+    UV-64 step still faulted 38,000 to 78,000 pages instead of 900, and after jax's backend
+    had started, as many as unset)."""
     if not sys.platform.startswith("linux"):
         return False
     name = ctypes.util.find_library("c")
@@ -40,7 +42,8 @@ def keep_freed_host_memory() -> bool:
     return all(mallopt(option, value) == 1 for option, value in _SETTINGS)
 
 
-def apply_allocator_choice(default_allocator: bool) -> str:
-    """The benchmarks' --default-allocator switch: 'kept' when `keep_freed_host_memory`
-    applied, else 'default' (asked for, or not on glibc); recorded beside their timings."""
-    return "kept" if not default_allocator and keep_freed_host_memory() else "default"
+def allocator_choice(argv) -> str:
+    """The benchmarks' --default-allocator switch, read from argv before their imports start
+    threads: 'kept' when `keep_freed_host_memory` applied, else 'default' (asked for, or not
+    on glibc); recorded beside their timings."""
+    return "default" if "--default-allocator" in argv or not keep_freed_host_memory() else "kept"

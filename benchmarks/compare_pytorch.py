@@ -33,11 +33,10 @@ import platform
 import sys
 import time
 
-from autoavatar_jax.host import keep_freed_host_memory
+from autoavatar_jax.host import allocator_choice
 
-# Before torch is imported: its threads take allocator arenas as they start, and those keep
-# the default behaviour.
-HOST_ALLOCATOR = "default" if "--default-allocator" in sys.argv or not keep_freed_host_memory() else "kept"
+# Before numpy, jax and torch start their threads (autoavatar_jax.host).
+HOST_ALLOCATOR = allocator_choice(sys.argv)
 
 import jax
 import jax.numpy as jnp

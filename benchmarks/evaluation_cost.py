@@ -16,7 +16,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
+
+from autoavatar_jax.host import allocator_choice
+
+# Before numpy and jax start their threads (autoavatar_jax.host).
+HOST_ALLOCATOR = allocator_choice(sys.argv)
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +39,6 @@ from autoavatar_jax.evaluate import (
     rollouts,
     start_frames,
 )
-from autoavatar_jax.host import apply_allocator_choice
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
 from autoavatar_jax.runs import RunDir, load_run
 
@@ -60,7 +65,6 @@ def main():
     parser.add_argument("--default-allocator", action="store_true",
                         help="leave glibc's allocator as it is (see autoavatar_jax.host)")
     args = parser.parse_args()
-    allocator = apply_allocator_choice(args.default_allocator)
     cache = Cache(args.cache or RunDir(args.run).record()["cache"])
     avatar, run_config = load_run(args.run, cache)
     config = avatar.config
@@ -71,7 +75,7 @@ def main():
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
                             config, settings.horizon)
     result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs), args.repeats)
-    report = {"method": config.method, "sequence": args.sequence, "start": start, "host_allocator": allocator,
+    report = {"method": config.method, "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
               "rollout_30_steps_s": rollout_seconds, "rollout_first_call_s": rollout_first}
 
     frame = frame_at(result, 0, 8)

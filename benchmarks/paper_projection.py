@@ -18,6 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
+
+from autoavatar_jax.host import allocator_choice
+
+# Before numpy and jax start their threads (autoavatar_jax.host).
+HOST_ALLOCATOR = allocator_choice(sys.argv)
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +34,6 @@ from train_step import stand_in_caches, time_stage
 from autoavatar_jax import evaluate
 from autoavatar_jax.configs import get_config
 from autoavatar_jax.data.cache import Cache
-from autoavatar_jax.host import apply_allocator_choice
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.runs import init_state, load_run
@@ -52,7 +57,6 @@ def main():
     parser.add_argument("--default-allocator", action="store_true",
                         help="leave glibc's allocator as it is (see autoavatar_jax.host)")
     args = parser.parse_args()
-    allocator = apply_allocator_choice(args.default_allocator)
     counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
     config = get_config("paper", method=args.method, uv_resolution=args.uv,
                         train=dict(stage1_points=counts(args.points), stage2_points=counts(args.rollout_points)),
@@ -88,7 +92,7 @@ def main():
 
     print(json.dumps({
         "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
-        "cpu": platform.processor() or platform.machine(), "host_allocator": allocator, "method": args.method,
+        "cpu": platform.processor() or platform.machine(), "host_allocator": HOST_ALLOCATOR, "method": args.method,
         "config": {"uv_resolution": config.model.uv_resolution, "stage1_points": list(train.stage1_points),
                    "stage2_points": list(train.stage2_points), "mesh_resolution": settings.mesh_resolution},
         "stage1": stages[1], "stage2": stages[2],

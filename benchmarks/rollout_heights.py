@@ -14,7 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+
+from autoavatar_jax.host import allocator_choice
+
+# Before numpy and jax start their threads (autoavatar_jax.host).
+HOST_ALLOCATOR = allocator_choice(sys.argv)
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +28,6 @@ import numpy as np
 
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import height_errors, reads_before, rollout_inputs, rollouts, start_frames
-from autoavatar_jax.host import apply_allocator_choice
 from autoavatar_jax.runs import load_run
 
 
@@ -41,9 +46,8 @@ def main():
     parser.add_argument("--default-allocator", action="store_true",
                         help="leave glibc's allocator as it is (see autoavatar_jax.host)")
     args = parser.parse_args()
-    allocator = apply_allocator_choice(args.default_allocator)
     cache = Cache(args.cache)
-    report = {"host_allocator": allocator}
+    report = {"host_allocator": HOST_ALLOCATOR}
     for run in args.runs:
         avatar, config = load_run(run, cache)
         model = avatar.config

@@ -21,7 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
+
+from autoavatar_jax.host import allocator_choice
+
+# Before numpy and jax start their threads (autoavatar_jax.host).
+HOST_ALLOCATOR = allocator_choice(sys.argv)
 
 import jax
 import numpy as np
@@ -29,7 +35,6 @@ import numpy as np
 from autoavatar_jax.configs import get_config
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import device_cache_from_arrays, with_rollout
-from autoavatar_jax.host import apply_allocator_choice
 from autoavatar_jax.model.autoavatar import METHODS
 from autoavatar_jax.train import init_state, load_training_data, train_step
 
@@ -89,7 +94,6 @@ def main():
     parser.add_argument("--default-allocator", action="store_true",
                         help="leave glibc's allocator as it is (see autoavatar_jax.host)")
     args = parser.parse_args()
-    allocator = apply_allocator_choice(args.default_allocator)
     counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
     overrides = dict(model=dict(uv_resolution=args.uv, neighbours=args.neighbours,
                                 decoder_hidden=args.decoder_hidden, body_prior=False if args.no_body_prior else None),
@@ -111,7 +115,7 @@ def main():
                 print(json.dumps(entry), flush=True)
                 results.append(entry)
     print(json.dumps({"device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
-                      "cpu": platform.processor() or platform.machine(), "host_allocator": allocator,
+                      "cpu": platform.processor() or platform.machine(), "host_allocator": HOST_ALLOCATOR,
                       "results": results}, indent=1))
 
 

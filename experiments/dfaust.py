@@ -38,7 +38,6 @@ from autoavatar_jax.data.prepare import prepare_cache
 from autoavatar_jax.data.synthetic4d import SUBJECT as SYNTHETIC_SUBJECT
 from autoavatar_jax.data.synthetic4d import generate_subject
 from autoavatar_jax.evaluate import ScanFractions, count_records, evaluate_sequence, summarise
-from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.autoavatar import METHODS, PAPER_NAMES
 from autoavatar_jax.runs import RunDir, load_run
@@ -89,7 +88,6 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    keep_freed_host_memory()
     try:
         return run(args)
     except (ValueError, FileNotFoundError) as error:

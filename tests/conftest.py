@@ -10,20 +10,22 @@ import os
 import shutil
 import tempfile
 
-# Compiling is most of the suite's time and its programs are tiny: LLVM at -O0 about halves
-# XLA's compile time. Under pytest-xdist each worker also gets one core's worth of XLA
-# threads: two workers that each ran a two-thread pool on two cores would only take turns.
-_flags = [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0",
-          "--xla_llvm_disable_expensive_passes=true"]
+from autoavatar_jax.host import keep_freed_host_memory
+
+# Before numpy and jax start their threads (autoavatar_jax.host).
+keep_freed_host_memory()
+
+# Under pytest-xdist each worker gets one core's worth of XLA threads: two workers that each
+# ran a two-thread pool on two cores would only take turns.
 if os.environ.get("PYTEST_XDIST_WORKER"):
-    _flags.append("--xla_cpu_multi_thread_eigen=false")
-os.environ["XLA_FLAGS"] = " ".join(_flags).strip()
+    os.environ["XLA_FLAGS"] = " ".join(
+        [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false"]
+    ).strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from autoavatar_jax.body.synthetic import synthetic_body  # noqa: E402
-from autoavatar_jax.host import keep_freed_host_memory  # noqa: E402
 
 SEQUENCES = ["jumping_jacks", "chicken_wings", "one_leg_jump"]
 SUBJECT_FRAMES = 12
@@ -40,7 +42,6 @@ _compilation_cache = None
 
 def pytest_configure(config):
     global _compilation_cache
-    keep_freed_host_memory()
     _compilation_cache = tempfile.mkdtemp(prefix="autoavatar-xla-cache-")
     jax.config.update("jax_compilation_cache_dir", _compilation_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from autoavatar_jax.host import apply_allocator_choice, keep_freed_host_memory
+from autoavatar_jax.host import allocator_choice, keep_freed_host_memory
 
 BLOCK_BYTES = 64 << 20
 
@@ -36,4 +36,4 @@ def test_a_freed_block_is_reused_without_faulting_its_pages_again():
 
 
 def test_the_default_allocator_can_be_asked_for():
-    assert apply_allocator_choice(default_allocator=True) == "default"
+    assert allocator_choice(["benchmarks/train_step.py", "--default-allocator"]) == "default"

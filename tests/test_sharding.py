@@ -79,8 +79,9 @@ SCRIPT = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def two_devices(tiny_cache):
     env = dict(os.environ)
-    # conftest's compile settings are in XLA_FLAGS already.
-    env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=2"])
+    # LLVM at -O0 halves XLA's compile time here, and the steps are tiny.
+    env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=2",
+                                 "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"])
     result = subprocess.run([sys.executable, "-c", SCRIPT, str(tiny_cache)], env=env, capture_output=True,
                             text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
