@@ -42,8 +42,18 @@ def keep_freed_host_memory() -> bool:
     return all(mallopt(option, value) == 1 for option, value in _SETTINGS)
 
 
+ALLOCATOR_FLAG = "--default-allocator"
+
+
 def allocator_choice(argv) -> str:
-    """The benchmarks' --default-allocator switch, read from argv before their imports start
+    """The benchmarks' ALLOCATOR_FLAG switch, read from argv before their imports start
     threads: 'kept' when `keep_freed_host_memory` applied, else 'default' (asked for, or not
     on glibc); recorded beside their timings."""
-    return "default" if "--default-allocator" in argv or not keep_freed_host_memory() else "kept"
+    return "default" if ALLOCATOR_FLAG in argv or not keep_freed_host_memory() else "kept"
+
+
+def add_allocator_flag(parser) -> None:
+    """Declares ALLOCATOR_FLAG on a benchmark's argparse parser, for its --help; the choice
+    itself was made by `allocator_choice` before the imports."""
+    parser.add_argument(ALLOCATOR_FLAG, action="store_true",
+                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")

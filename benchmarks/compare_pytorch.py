@@ -33,7 +33,7 @@ import platform
 import sys
 import time
 
-from autoavatar_jax.host import allocator_choice
+from autoavatar_jax.host import add_allocator_flag, allocator_choice
 
 # Before numpy, jax and torch start their threads (autoavatar_jax.host).
 HOST_ALLOCATOR = allocator_choice(sys.argv)
@@ -249,8 +249,7 @@ def main():
                         help="UV:surface,perturbed,uniform per configuration")
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--sequences", type=int, default=2)
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")
+    add_allocator_flag(parser)
     args = parser.parse_args()
     threads = os.cpu_count()
     torch.set_num_threads(threads)

@@ -19,7 +19,7 @@ import json
 import sys
 import time
 
-from autoavatar_jax.host import allocator_choice
+from autoavatar_jax.host import add_allocator_flag, allocator_choice
 
 # Before numpy and jax start their threads (autoavatar_jax.host).
 HOST_ALLOCATOR = allocator_choice(sys.argv)
@@ -62,8 +62,7 @@ def main():
     parser.add_argument("--sequence", default="one_leg_jump")
     parser.add_argument("--mesh-resolution", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")
+    add_allocator_flag(parser)
     args = parser.parse_args()
     cache = Cache(args.cache or RunDir(args.run).record()["cache"])
     avatar, run_config = load_run(args.run, cache)

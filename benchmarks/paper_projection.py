@@ -20,7 +20,7 @@ import json
 import platform
 import sys
 
-from autoavatar_jax.host import allocator_choice
+from autoavatar_jax.host import add_allocator_flag, allocator_choice
 
 # Before numpy and jax start their threads (autoavatar_jax.host).
 HOST_ALLOCATOR = allocator_choice(sys.argv)
@@ -54,8 +54,7 @@ def main():
     parser.add_argument("--uv", type=int, default=None)
     parser.add_argument("--points", default=None)
     parser.add_argument("--rollout-points", default=None)
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")
+    add_allocator_flag(parser)
     args = parser.parse_args()
     counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
     config = get_config("paper", method=args.method, uv_resolution=args.uv,

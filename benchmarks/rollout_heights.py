@@ -17,7 +17,7 @@ import json
 import sys
 import time
 
-from autoavatar_jax.host import allocator_choice
+from autoavatar_jax.host import add_allocator_flag, allocator_choice
 
 # Before numpy and jax start their threads (autoavatar_jax.host).
 HOST_ALLOCATOR = allocator_choice(sys.argv)
@@ -43,8 +43,7 @@ def main():
     parser.add_argument("--runs", nargs="+", required=True)
     parser.add_argument("--horizon", type=int, default=4)
     parser.add_argument("--max-starts", type=int, default=4)
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")
+    add_allocator_flag(parser)
     args = parser.parse_args()
     cache = Cache(args.cache)
     report = {"host_allocator": HOST_ALLOCATOR}

@@ -24,7 +24,7 @@ import platform
 import sys
 import time
 
-from autoavatar_jax.host import allocator_choice
+from autoavatar_jax.host import add_allocator_flag, allocator_choice
 
 # Before numpy and jax start their threads (autoavatar_jax.host).
 HOST_ALLOCATOR = allocator_choice(sys.argv)
@@ -91,8 +91,7 @@ def main():
     parser.add_argument("--neighbours", type=int, default=None)
     parser.add_argument("--decoder-hidden", type=int, default=None)
     parser.add_argument("--no-body-prior", action="store_true")
-    parser.add_argument("--default-allocator", action="store_true",
-                        help="leave glibc's allocator as it is (see autoavatar_jax.host)")
+    add_allocator_flag(parser)
     args = parser.parse_args()
     counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
     overrides = dict(model=dict(uv_resolution=args.uv, neighbours=args.neighbours,

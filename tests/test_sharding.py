@@ -17,7 +17,7 @@ SCRIPT = textwrap.dedent("""
     import dataclasses, json, sys
     import jax, jax.numpy as jnp, numpy as np
     from autoavatar_jax.configs import get_config
-    from autoavatar_jax.evaluate import rollout_inputs, sharded_rollouts, start_frames
+    from autoavatar_jax.evaluate import rollout_inputs, rollouts, sharded_rollouts, start_frames
     from autoavatar_jax.data.cache import Cache
     from autoavatar_jax.model.avatar import Avatar
     from autoavatar_jax.runs import init_state
@@ -65,7 +65,7 @@ SCRIPT = textwrap.dedent("""
     # device's rollouts of those same pairs.
     pairs = [jax.tree.map(lambda x: x[0:2], inputs), jax.tree.map(lambda x: x[np.array([2, 2])], inputs)]
     single = jax.tree.map(lambda *parts: np.concatenate(parts)[:3],
-                          *[jax.device_get(sharded_rollouts(avatar, pair)) for pair in pairs])
+                          *[jax.device_get(rollouts(avatar, pair)) for pair in pairs])
     out["rollout_starts"] = int(split.frames.features.shape[0])
     out["rollout_difference"] = max(jax.tree.leaves(jax.tree.map(
         lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max() / max(1.0, np.abs(np.asarray(a)).max())),
