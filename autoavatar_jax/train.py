@@ -40,8 +40,8 @@ from autoavatar_jax.sharding import BATCH_AXIS, check_batch, data_mesh, is_main_
 
 def _frame_loss(avatar: Avatar, window, weights: LossWeights, frame, r):
     """The IGR loss (loss, terms) of a predicted frame against rollout step r's points."""
-    return igr_loss(functools.partial(avatar.sdf, frame), window.surface_points[r], window.surface_normals[r],
-                    window.perturbed_points[r], window.uniform_points[r], weights)
+    return igr_loss(functools.partial(avatar.sdf_and_gradient, frame), window.surface_points[r],
+                    window.surface_normals[r], window.perturbed_points[r], window.uniform_points[r], weights)
 
 
 def rollout_histories(avatar: Avatar, window, steps: int):

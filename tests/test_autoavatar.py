@@ -1,4 +1,5 @@
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +19,7 @@ from autoavatar_jax.model.autoavatar import (
 )
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.decoder import SDFDecoder
+from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
 
 from helpers import perturbed
 
@@ -26,6 +28,17 @@ from helpers import perturbed
 def context16(small_body):
     model, layout = small_body
     return build_context(model, layout, ModelConfig(uv_resolution=16))
+
+
+@pytest.fixture(scope="module")
+def prior_model(context16, small_body):
+    """'ours' with the body prior at UV 16: (config, net, untrained parameters)."""
+    model, _ = small_body
+    config = ModelConfig(uv_resolution=16, body_prior=True)
+    net = AutoAvatar(config)
+    heights = jnp.zeros((config.history, model.num_vertices))
+    poses = jnp.zeros((config.pose_frames, 75))
+    return config, net, jax.jit(net.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
 
 
 def test_config_channels_and_validation():
@@ -120,6 +133,52 @@ def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
     np.testing.assert_allclose(got, expected, atol=2e-5)
 
 
+def test_avatar_sdf_gradient_and_loss_gradient_equal_the_flax_formulation(context16, small_body, prior_model):
+    """`Avatar.sdf_and_gradient` (the step's decoder: weights normalised once, the first
+    layer's feature rows per observer, the query partials written out; the body prior on, so
+    its branch is covered too) against the flax decoder (`AutoAvatar.decode`) through
+    `frame_sdf` with reverse-mode autodiff: the SDF, its spatial gradient, and the parameter
+    and feature gradients of the IGR loss. (`Avatar.sdf` against the flax decoder:
+    tests/test_evaluate.py.)"""
+    model, _ = small_body
+    config, net, params = prior_model
+    params = perturbed(params, 5, 3e-2)
+    n = model.num_vertices
+    heights = 0.005 * jax.random.normal(jax.random.key(0), (config.history, n))
+    poses = 0.2 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
+    frame = jax.jit(Avatar.frame)(Avatar(params, context16, config), heights, poses)
+    on_body = model.v_template[:: n // 96][:96]
+    points = jnp.concatenate([on_body, on_body + 0.03 * jax.random.normal(jax.random.key(3), on_body.shape)])
+    normals = jax.random.normal(jax.random.key(4), (96, 3))
+
+    def reference(params, frame, points):
+        decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
+        return sdf_and_gradient(lambda x: frame_sdf(decode, frame, x, config.neighbours), points)
+
+    def fast(params, frame, points):
+        return Avatar(params, context16, config).sdf_and_gradient(frame, points)
+
+    @jax.jit
+    def both(params, frame, points, normals):
+        def loss_gradient(values_and_gradients):
+            def loss(params, features):
+                field = functools.partial(values_and_gradients, params, dataclasses.replace(frame, features=features))
+                return igr_loss(field, points[:96], normals, points[96:160], points[160:])[0]
+            return jax.grad(loss, argnums=(0, 1))(params, frame.features)
+
+        return [(f(params, frame, points), loss_gradient(f)) for f in (reference, fast)]
+
+    ((expected_sdf, expected_gradient), expected), ((sdf, gradient), got) = both(params, frame, points, normals)
+    assert float(jnp.std(expected_sdf)) > 1e-3
+    np.testing.assert_allclose(sdf, expected_sdf, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(gradient, expected_gradient, atol=1e-4 * float(jnp.abs(expected_gradient).max()))
+    for (path, e), g in zip(jax.tree_util.tree_leaves_with_path(expected), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_allclose(g, e, atol=1e-4 * float(jnp.abs(e).max()) + 1e-6, err_msg=jax.tree_util.keystr(path))
+    # Every decoder parameter is live, bar the pooling logit's bias: a softmax ignores a shift.
+    decoder = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(got[0]["params"]["decoder"])}
+    assert all(float(jnp.abs(v).max()) > 1e-5 for k, v in decoder.items() if "Dense_2']['bias" not in k), decoder.keys()
+
+
 def test_freeze_extremities(context16):
     mask = context16.extremity
     features = jnp.ones((mask.shape[0], 4))
@@ -128,14 +187,12 @@ def test_freeze_extremities(context16):
     assert (mask == 1).any() and (mask == 0).any()
 
 
-def test_body_prior_starts_at_the_body(context16, small_body):
+def test_body_prior_starts_at_the_body(context16, small_body, prior_model):
     """With the prior, the untrained SDF is the posed body's own signed distance."""
     model, _ = small_body
-    config = ModelConfig(uv_resolution=16, body_prior=True)
-    net = AutoAvatar(config)
+    config, _, params = prior_model
     heights = jnp.zeros((config.history, model.num_vertices))
     poses = jnp.zeros((config.pose_frames, 75))
-    params = jax.jit(net.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
     vertices = np.asarray(model.v_template)
     normals = np.asarray(vertex_normals(model.v_template, model.faces))
     offsets = jnp.array([-0.01, 0.0, 0.01])

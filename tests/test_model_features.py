@@ -1,3 +1,5 @@
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,8 +10,21 @@ from scipy.spatial.transform import Rotation
 from autoavatar_jax.body.model import SMPL_PARENTS
 from autoavatar_jax.body.observers import joint_association
 from autoavatar_jax.model import features as F
-from autoavatar_jax.model.decoder import SDFDecoder, fourier_encode, knn, neighbour_geometry, softplus
+from autoavatar_jax.model.decoder import (
+    SDFDecoder,
+    decode_projected,
+    decode_projected_with_partials,
+    decoder_weights,
+    fourier_encode,
+    knn,
+    neighbour_geometry,
+    project_features,
+    softplus,
+    softplus_and_slope,
+)
 from autoavatar_jax.model.losses import LossWeights, igr_loss, sdf_and_gradient
+
+from helpers import perturbed
 
 
 def random_poses(key, shape):
@@ -161,6 +176,41 @@ def test_decoder_gradients_match_finite_differences(cloud_decoder):
                 modes=["rev", "fwd"])
 
 
+def test_projected_decoder_and_its_partials_equal_the_flax_decoder(cloud_decoder):
+    """The decoder as the step runs it (weight normalisation applied once, the first layer's
+    feature rows applied per observer, the query partials written out) against `SDFDecoder`
+    as one flax call and reverse-mode autodiff of it, with every parameter perturbed so that
+    the weight-norm scales, biases and the zero-free output layer all matter."""
+    decoder, params, _, observers, normals, features = cloud_decoder
+    params = perturbed(params, 11, 0.05)
+    queries = jax.random.normal(jax.random.key(12), (48, 3)) * 0.3
+    idx = knn(queries, observers, 20)
+    d, c = neighbour_geometry(queries, observers, normals, idx)
+    weights = decoder_weights(params["params"])
+    reference = decoder.apply(params, features[idx], d, c)
+    projected = project_features(weights, features)[idx]
+    assert float(jnp.std(reference)) > 1e-2
+    np.testing.assert_allclose(decode_projected(weights, projected, d, c), reference, rtol=1e-5, atol=1e-6)
+    sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected, d, c)
+    expected_d, expected_c = jax.grad(lambda d, c: jnp.sum(decoder.apply(params, features[idx], d, c)),
+                                      argnums=(0, 1))(d, c)
+    np.testing.assert_allclose(sdf, reference, rtol=1e-5, atol=1e-6)
+    for got, expected in ((d_distance, expected_d), (d_cosine, expected_c)):
+        scale = float(jnp.abs(expected).max())
+        assert scale > 1e-2
+        np.testing.assert_allclose(got, expected, atol=2e-5 * scale)
+
+
+def test_softplus_and_slope_equal_softplus_and_its_derivative():
+    """Across the threshold (beta x = 20 at x = 0.2) and far below it."""
+    x = jnp.concatenate([jnp.linspace(-1.0, 1.0, 201), jnp.array([0.0, 0.2, -0.2, 0.19999, 0.20001])])
+    value, slope = softplus_and_slope(x)
+    np.testing.assert_allclose(value, softplus(x), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(slope, jax.vmap(jax.grad(softplus))(x), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(jax.vmap(jax.grad(lambda x: softplus_and_slope(x)[1]))(x),
+                               jax.vmap(jax.grad(jax.grad(softplus)))(x), rtol=1e-4, atol=1e-3)
+
+
 def test_fourier_encoding_values():
     x = jnp.array([[0.3, -0.7], [1.0, 0.05]])
     encoded = np.asarray(fourier_encode(x))
@@ -208,7 +258,7 @@ def test_igr_loss_terms_against_numpy():
     near = surface + 0.05 * jax.random.normal(jax.random.key(1), (200, 3))
     box = jax.random.uniform(jax.random.key(2), (100, 3), minval=-0.5, maxval=0.5)
     weights = LossWeights(surface=3.0, normal=0.5, eikonal=0.25, off_surface=2.0, gamma=20.0)
-    total, terms = igr_loss(field, surface, normals, near, box, weights)
+    total, terms = igr_loss(functools.partial(sdf_and_gradient, field), surface, normals, near, box, weights)
 
     s, n, p, u = (np.asarray(a, np.float64) for a in (surface, normals, near, box))
     value = lambda x: (np.sum(x**2, axis=-1) - radius**2) / (2 * radius)  # noqa: E731

@@ -277,13 +277,25 @@ def posed_frame(context: BodyContext, pose, features) -> Frame:
     )
 
 
+def frame_neighbours(frame: Frame, points, neighbours: int):
+    """Indices (P,k) of the k = neighbours nearest observers of world points (P,3), nearest
+    first, found in the root frame."""
+    return knn(F.to_root_frame(points, frame.joint_frames), frame.observers, neighbours)
+
+
+def frame_geometry(frame: Frame, points, indices):
+    """(distance, cosine) (P,k) of world points (P,3) to the observers `indices` (P,k) of a
+    frame, in its root frame: the query's only way into the decoder."""
+    local = F.to_root_frame(points, frame.joint_frames)
+    return neighbour_geometry(local, frame.observers, frame.observer_normals, indices)
+
+
 def frame_sdf(decode, frame: Frame, points, neighbours: int):
     """The SDF (P,) of a frame at world points (P,3): the k nearest observers of each point in
     the root frame, their features, distances and cosines, through
     decode(neighbour_features (P,k,C), distance (P,k), cosine (P,k)) -> (P,)."""
-    local = F.to_root_frame(points, frame.joint_frames)
-    indices = knn(local, frame.observers, neighbours)
-    distance, cosine = neighbour_geometry(local, frame.observers, frame.observer_normals, indices)
+    indices = frame_neighbours(frame, points, neighbours)
+    distance, cosine = frame_geometry(frame, points, indices)
     return decode(frame.features[indices], distance, cosine)
 
 

@@ -21,11 +21,19 @@ from autoavatar_jax.model.autoavatar import (
     BodyContext,
     Frame,
     ModelConfig,
+    body_distance,
     encode_heights,
-    frame_sdf,
+    frame_geometry,
+    frame_neighbours,
     freeze_extremities,
     posed_body,
     posed_frame,
+)
+from autoavatar_jax.model.decoder import (
+    decode_projected,
+    decode_projected_with_partials,
+    decoder_weights,
+    project_features,
 )
 
 
@@ -60,8 +68,37 @@ class Avatar:
 
     def sdf(self, frame: Frame, points):
         """The SDF (P,) of a frame at world points (P,3); the decoder only."""
-        decode = lambda *a: self.net.apply(self.params, *a, method=AutoAvatar.decode)  # noqa: E731
-        return frame_sdf(decode, frame, points, self.config.neighbours)
+        indices = frame_neighbours(frame, points, self.config.neighbours)
+        distance, cosine = frame_geometry(frame, points, indices)
+        weights, projected, offsets = self._decoder_inputs(frame)
+        sdf = decode_projected(weights, projected[indices], distance, cosine)
+        if offsets is not None:
+            sdf = sdf + body_distance(distance, cosine, self.config.prior_width, offsets[indices])
+        return sdf
+
+    def sdf_and_gradient(self, frame: Frame, points):
+        """The SDF (P,) of a frame at world points (P,3) and its spatial gradient (P,3), what
+        the IGR loss reads: the decoder's partials in each neighbour's distance and cosine
+        (`decode_projected_with_partials`), pulled back through the query's geometry."""
+        indices = frame_neighbours(frame, points, self.config.neighbours)
+        (distance, cosine), geometry_pullback = jax.vjp(lambda p: frame_geometry(frame, p, indices), points)
+        weights, projected, offsets = self._decoder_inputs(frame)
+        sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected[indices], distance, cosine)
+        if offsets is not None:
+            prior = lambda d, c: body_distance(d, c, self.config.prior_width, offsets[indices])  # noqa: E731
+            prior_sdf, prior_pullback = jax.vjp(prior, distance, cosine)
+            prior_distance, prior_cosine = prior_pullback(jnp.ones_like(prior_sdf))
+            sdf, d_distance, d_cosine = sdf + prior_sdf, d_distance + prior_distance, d_cosine + prior_cosine
+        (gradient,) = geometry_pullback((d_distance, d_cosine))
+        return sdf, gradient
+
+    def _decoder_inputs(self, frame: Frame):
+        """The decoder's weights, the frame's observer features through the first layer's
+        feature half (M,H), and the body prior's observer offsets (M,) (None without it);
+        `AutoAvatar.decode` is the same decoder written as one flax call."""
+        weights = decoder_weights(self.params["params"]["decoder"])
+        offsets = frame.features[:, self.config.feature_channels] if self.config.body_prior else None
+        return weights, project_features(weights, frame.features), offsets
 
     def encode(self, frame: Frame):
         """The frame's surface as signed heights (N,) along its own posed body's normals."""

@@ -7,13 +7,18 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 NUM_FREQUENCIES = 4
+GEOMETRY_CHANNELS = 2 + 4 * NUM_FREQUENCIES
 KNN_CHUNK = 4096
+SOFTPLUS_BETA = 100.0
+# flax.linen.WeightNorm's default epsilon under the squared norm.
+WEIGHT_NORM_EPSILON = 1e-12
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
@@ -118,3 +123,95 @@ class SDFDecoder(nn.Module):
         pooled = softplus(nn.WeightNorm(nn.Dense(self.hidden))(pooled))
         init = nn.initializers.zeros if self.zero_output else nn.initializers.lecun_normal()
         return nn.Dense(1, kernel_init=init)(pooled)[..., 0]
+
+
+class DecoderWeights(NamedTuple):
+    """`SDFDecoder`'s parameters as the matrices it applies, weight normalisation done: the
+    first layer split into its geometry rows (18,H) and feature rows (C,H), the hidden layer
+    (H,H), the pooling logit (H,) and the head (H,H) and output (H,) with their biases."""
+
+    geometry: jax.Array
+    features: jax.Array
+    bias: jax.Array
+    hidden: jax.Array
+    hidden_bias: jax.Array
+    pool: jax.Array
+    pool_bias: jax.Array
+    head: jax.Array
+    head_bias: jax.Array
+    out: jax.Array
+    out_bias: jax.Array
+
+
+def _weight_normalised(dense, scale):
+    kernel = dense["kernel"]
+    return scale * kernel * jax.lax.rsqrt(jnp.sum(kernel * kernel, axis=0) + WEIGHT_NORM_EPSILON), dense["bias"]
+
+
+def decoder_weights(params) -> DecoderWeights:
+    """The `DecoderWeights` of an `SDFDecoder`'s parameter tree (its 'params' collection)."""
+    first, bias = _weight_normalised(params["Dense_0"], params["WeightNorm_0"]["Dense_0/kernel/scale"])
+    hidden, hidden_bias = _weight_normalised(params["Dense_1"], params["WeightNorm_1"]["Dense_1/kernel/scale"])
+    head, head_bias = _weight_normalised(params["Dense_3"], params["WeightNorm_2"]["Dense_3/kernel/scale"])
+    return DecoderWeights(
+        geometry=first[:GEOMETRY_CHANNELS], features=first[GEOMETRY_CHANNELS:], bias=bias,
+        hidden=hidden, hidden_bias=hidden_bias,
+        pool=params["Dense_2"]["kernel"][:, 0], pool_bias=params["Dense_2"]["bias"][0],
+        head=head, head_bias=head_bias, out=params["Dense_4"]["kernel"][:, 0], out_bias=params["Dense_4"]["bias"][0],
+    )
+
+
+def softplus_and_slope(x, beta: float = SOFTPLUS_BETA):
+    """`softplus` (x) and its derivative sigmoid(beta x), from one exponential: with
+    e = exp(-beta |x|), log(1 + exp(beta x)) / beta = max(x, 0) + log1p(e) / beta and the
+    sigmoid is 1 / (1 + e) or e / (1 + e). Equal to `softplus` in float32 beyond its threshold
+    too (there they differ by under 1e-10, and sigmoid(20) rounds to 1)."""
+    e = jnp.exp(-beta * jnp.abs(x))
+    reciprocal = 1.0 / (1.0 + e)
+    return jnp.maximum(x, 0.0) + jnp.log1p(e) / beta, jnp.where(x >= 0.0, reciprocal, e * reciprocal)
+
+
+def project_features(weights: DecoderWeights, features):
+    """The first layer's feature half, applied once per observer rather than once per
+    neighbour row: features (M,C'), of which the first C are read -> (M,H)."""
+    return features[:, : weights.features.shape[0]] @ weights.features
+
+
+def _per_neighbour(weights: DecoderWeights, projected, distance, cosine):
+    """The two per-neighbour layers: (P,k,H) activations, the geometry's pullback and the
+    two layers' Softplus slopes."""
+    geometry = lambda cosine, distance: fourier_encode(jnp.stack([cosine, distance], axis=-1)) @ weights.geometry  # noqa: E731
+    first, geometry_pullback = jax.vjp(geometry, cosine, distance)
+    x1, slope1 = softplus_and_slope(first + projected + weights.bias)
+    x2, slope2 = softplus_and_slope(x1 @ weights.hidden + weights.hidden_bias)
+    return x2, (geometry_pullback, slope1, slope2)
+
+
+def _pool_and_head(weights: DecoderWeights, x2):
+    """(P,k,H) per-neighbour activations -> SDF (P,): the softmax pooling and the head."""
+    pooling = jax.nn.softmax(x2 @ weights.pool + weights.pool_bias, axis=-1)
+    pooled = jnp.einsum("...k,...kc->...c", pooling, x2)
+    return softplus(pooled @ weights.head + weights.head_bias) @ weights.out + weights.out_bias
+
+
+def decode_projected(weights: DecoderWeights, projected, distance, cosine):
+    """`SDFDecoder` from projected neighbour features (P,k,H) (`project_features` gathered)
+    and (P,k) distances and cosines -> SDF (P,)."""
+    return _pool_and_head(weights, _per_neighbour(weights, projected, distance, cosine)[0])
+
+
+def decode_projected_with_partials(weights: DecoderWeights, projected, distance, cosine):
+    """`decode_projected` and its partial derivatives in each neighbour's distance and cosine:
+    -> sdf (P,), d sdf / d distance (P,k), d sdf / d cosine (P,k).
+
+    The query reaches the decoder through these two numbers per neighbour only, so this is all
+    a query gradient needs. The backward pass through the per-neighbour layers, where the
+    work is, is written out: it reuses the forward's sigmoids, skips the first layer's feature
+    rows and leaves one plain graph for the parameter gradient of the IGR loss instead of
+    reverse mode over reverse mode. The pooling and the head, per point, are left to autodiff."""
+    x2, (geometry_pullback, slope1, slope2) = _per_neighbour(weights, projected, distance, cosine)
+    sdf, head_pullback = jax.vjp(functools.partial(_pool_and_head, weights), x2)
+    (d_x2,) = head_pullback(jnp.ones_like(sdf))
+    d_first = slope1 * ((slope2 * d_x2) @ weights.hidden.T)
+    d_cosine, d_distance = geometry_pullback(d_first)
+    return sdf, d_distance, d_cosine

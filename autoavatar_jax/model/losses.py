@@ -27,16 +27,19 @@ def sdf_and_gradient(sdf_fn, points):
     return values, gradient
 
 
-def igr_loss(sdf_fn, surface_points, surface_normals, perturbed_points, uniform_points,
+def igr_loss(sdf_and_gradient_fn, surface_points, surface_normals, perturbed_points, uniform_points,
              weights: LossWeights = LossWeights()):
     """The paper's loss for one frame; returns (total, {term: value}).
+
+    sdf_and_gradient_fn: points (P,3) -> (sdf (P,), spatial gradient (P,3)), e.g.
+    `Avatar.sdf_and_gradient` of a frame, or `sdf_and_gradient` of any SDF by autodiff.
 
     surface_points, surface_normals (Ps,3) sampled on the scan; perturbed_points (Pp,3) near it;
     uniform_points (Pu,3) in the box. L_s and L_n on the surface points, the Eikonal term on
     the perturbed and uniform points, L_o on the uniform points alone.
     """
     points = jnp.concatenate([surface_points, perturbed_points, uniform_points], axis=0)
-    values, gradient = sdf_and_gradient(sdf_fn, points)
+    values, gradient = sdf_and_gradient_fn(points)
     ps, pp = surface_points.shape[0], perturbed_points.shape[0]
     on_surface = values[:ps]
     surface = jnp.mean(jnp.abs(on_surface))
