@@ -22,7 +22,7 @@ WEIGHT_NORM_EPSILON = 1e-12
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
-def softplus(x, beta: float = 100.0, threshold: float = 20.0):
+def softplus(x, beta: float = SOFTPLUS_BETA, threshold: float = 20.0):
     """PyTorch's Softplus(beta, threshold): log(1 + exp(beta x)) / beta, linear beyond the
     threshold. Its derivative is the logistic sigmoid(beta x) (1 beyond the threshold), written
     out: the IGR loss differentiates the decoder twice, and autodiff through `logaddexp` builds
