@@ -106,7 +106,10 @@ class EvaluationConfig:
     from start_resolution (`meshing.mesh_sdf`, exact for SDFs of Lipschitz constant up to
     `lipschitz`); the reported rollout steps (the last is the horizon), a start every `every`
     frames; the volume change from cube_points points drawn (seed) in a cube_size cube around
-    each registration vertex."""
+    each registration vertex. Each rollout step re-encodes its prediction bracketing within
+    +- warm_bracket metres of the step before's heights first, on every line where that
+    brackets a crossing (`heights.bracket_near_guess`); 0 brackets every line over the
+    whole height range, as training does."""
 
     mesh_resolution: int = 256
     start_resolution: int = 16
@@ -117,6 +120,7 @@ class EvaluationConfig:
     cube_points: int = 10
     cube_size: float = 0.05
     seed: int = 0
+    warm_bracket: float = 0.005
 
     def __post_init__(self):
         steps = tuple(int(s) for s in self.steps)
@@ -125,6 +129,8 @@ class EvaluationConfig:
         object.__setattr__(self, "steps", steps)
         if self.every < 1:
             raise ValueError(f"evaluation.every must be a positive number of frames, got {self.every}")
+        if not self.warm_bracket >= 0.0:
+            raise ValueError(f"evaluation.warm_bracket must be a non-negative distance in metres, got {self.warm_bracket}")
         ratio = self.mesh_resolution // self.start_resolution
         if self.mesh_resolution % self.start_resolution or ratio < 1 or ratio & (ratio - 1):
             raise ValueError(f"evaluation.mesh_resolution must be {self.start_resolution} times a power of two "

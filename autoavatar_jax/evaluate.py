@@ -70,24 +70,27 @@ def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int) ->
     return RolloutInputs(jnp.asarray(pose_windows, jnp.float32), jnp.asarray(histories, jnp.float32))
 
 
-@jax.jit
-def rollouts(avatar: Avatar, inputs: RolloutInputs) -> Rollout:
+@functools.partial(jax.jit, static_argnames="warm_bracket")
+def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0) -> Rollout:
     """Every start's rollout at once, the extremities held (the paper's inference): a Rollout
-    whose heights (S,K,N) and frames lead with (S,K). The avatar's config is static, so this
-    compiles once per configuration and input shapes."""
-    return jax.vmap(functools.partial(rollout, avatar, hold_extremities=True))(inputs.poses, inputs.history)
+    whose heights (S,K,N) and frames lead with (S,K); warm_bracket (metres, static) as for
+    `model.avatar.rollout` (`EvaluationConfig.warm_bracket`). The avatar's config is static,
+    so this compiles once per configuration and input shapes."""
+    step = functools.partial(rollout, avatar, hold_extremities=True, warm_bracket=warm_bracket)
+    return jax.vmap(step)(inputs.poses, inputs.history)
 
 
-def sharded_rollouts(avatar: Avatar, inputs: RolloutInputs, mesh: Mesh | None = None) -> Rollout:
+def sharded_rollouts(avatar: Avatar, inputs: RolloutInputs, mesh: Mesh | None = None,
+                     warm_bracket: float = 0.0) -> Rollout:
     """`rollouts` with the S starts split over the devices of a `sharding.data_mesh` (padded to a
     multiple of them with copies of the last start, which are dropped again); the result on
     the mesh's first device, where meshing and the metrics read it."""
     if mesh is None or mesh.size == 1:
-        return rollouts(avatar, inputs)
+        return rollouts(avatar, inputs, warm_bracket)
     count = inputs.poses.shape[0]
     pad = (-count) % mesh.size
     padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), inputs)
-    result = rollouts(replicate(avatar, mesh), shard_leading(padded, mesh))
+    result = rollouts(replicate(avatar, mesh), shard_leading(padded, mesh), warm_bracket)
     first = jax.tree_util.tree_map(lambda x: x[:count], result)
     return jax.device_put(first, mesh.devices.flat[0])
 
@@ -185,7 +188,7 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
         return
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts, config,
                             settings.horizon)
-    result = sharded_rollouts(avatar, inputs, mesh)
+    result = sharded_rollouts(avatar, inputs, mesh, settings.warm_bracket)
     keep_mesh = keep_mesh or (lambda start_index, step: False)
     keep = np.asarray(avatar.context.extremity) < 0.5
     offsets = None if scan_fractions is None else jnp.asarray(scan_fractions.offsets, jnp.float32)

@@ -1,10 +1,11 @@
 """What one evaluation start costs, component by component, as JSON.
 
 python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_leg_jump]
-    [--mesh-resolution 128] [--repeats 2]
+    [--mesh-resolution 128] [--repeats 2] [--warm-bracket METRES]
 
 For the first start of an evaluation sequence: the 30-step rollout (which keeps every step's
-Frame, so what follows decodes only), one marching-cubes mesh
+Frame, so what follows decodes only; with a warm bracket also the same rollout re-encoded
+with the full bracket, and how far the two rollouts' heights differ), one marching-cubes mesh
 (and its queries against the dense grid), one inside test of the prediction at the cube points
 around every registration vertex, the scan's inside fractions of one frame, and one
 scan-to-prediction distance. Each is timed after a warm-up call (compile excluded; the compile
@@ -62,6 +63,8 @@ def main():
     parser.add_argument("--sequence", default="one_leg_jump")
     parser.add_argument("--mesh-resolution", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--warm-bracket", type=float, default=None,
+                        help="metres; 0 re-encodes with the full bracket (default: the run's evaluation setting)")
     add_allocator_flag(parser)
     args = parser.parse_args()
     cache = Cache(args.cache or RunDir(args.run).record()["cache"])
@@ -69,13 +72,24 @@ def main():
     config = avatar.config
     settings = dataclasses.replace(run_config.evaluation, mesh_resolution=args.mesh_resolution,
                                    steps=(1, 2, 4, 8, 16, 30))
+    if args.warm_bracket is not None:
+        settings = dataclasses.replace(settings, warm_bracket=args.warm_bracket)
     arrays = cache.arrays(args.sequence)
     start = int(start_frames(len(arrays["poses"]), reads_before(config), settings.horizon, settings.every)[0])
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
                             config, settings.horizon)
-    result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs), args.repeats)
+    result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs, settings.warm_bracket),
+                                                    args.repeats)
     report = {"method": config.method, "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
+              "warm_bracket": settings.warm_bracket,
               "rollout_30_steps_s": rollout_seconds, "rollout_first_call_s": rollout_first}
+    if settings.warm_bracket > 0 and config.uses_heights:
+        cold, _, cold_seconds = _timed(lambda: rollouts(avatar, inputs, 0.0), args.repeats)
+        difference = np.abs(np.asarray(result.heights) - np.asarray(cold.heights)) * 1000
+        report.update(rollout_30_steps_full_bracket_s=cold_seconds,
+                      warm_minus_full_bracket_heights_mm={"mean": round(float(difference.mean()), 5),
+                                                          "max": round(float(difference.max()), 3),
+                                                          "mean_at_step_30": round(float(difference[0, -1].mean()), 5)})
 
     frame = frame_at(result, 0, 8)
     mesh, mesh_first, mesh_seconds = _timed(lambda: frame_mesh(avatar, frame, settings), args.repeats)

@@ -79,7 +79,7 @@ def main():
                                    settings.every)
     inputs = evaluate.rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts[:1],
                                      config.model, settings.horizon)
-    result, rollout_first, rollout_seconds = _timed(lambda: evaluate.rollouts(avatar, inputs), 2)
+    result, rollout_first, rollout_seconds = _timed(lambda: evaluate.rollouts(avatar, inputs, settings.warm_bracket), 2)
     frame = evaluate.frame_at(result, 0, 8)
     mesh, mesh_first, mesh_seconds = _timed(lambda: evaluate.frame_mesh(avatar, frame, settings), 2)
     offsets = jnp.asarray(cube_offsets(settings.seed, settings.cube_points, settings.cube_size), jnp.float32)

@@ -59,7 +59,7 @@ def main():
                 firsts = start + start_frames(stop - start, reads_before(model), args.horizon, config.evaluation.every)
                 firsts = firsts[: args.max_starts]
                 inputs = rollout_inputs(poses, heights, firsts, model, args.horizon)
-                result = rollouts(avatar, inputs)
+                result = rollouts(avatar, inputs, config.evaluation.warm_bracket)
                 predicted = result.heights if model.uses_heights else encoded_frames(avatar, result.frames)
                 truth = jnp.asarray(np.stack([heights[f : f + args.horizon] for f in firsts]))
                 errors.append(np.asarray(height_errors(predicted, truth, model.h_min)) * 1000)

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,6 +29,7 @@ from autoavatar_jax.model.autoavatar import (
     posed_frame,
 )
 from autoavatar_jax.model.avatar import Avatar
+from autoavatar_jax.model.decoder import SDFDecoder
 
 from helpers import perturbed
 
@@ -105,6 +108,46 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
     assert float(jnp.abs(predicted[1, 1] - predicted[1, 0]).max()) > 1e-4
     # Re-encoding a kept frame gives back the rollout's heights of that step.
     np.testing.assert_allclose(jax.jit(avatar.encode)(frame_at(result, 1, 2)), predicted[1, 1], atol=5e-5)
+
+
+def test_warm_bracketed_encoding_equals_the_full_bracket_on_the_body_prior(small_body):
+    """A frame re-encoded bracketing near the frame before's heights (the evaluation's default,
+    `Rollout` steps with warm_bracket) finds the roots the full bracket finds, to the root
+    finder's tolerance, on a surface that crosses each line once: the body prior (the decoder's
+    residual is zero at initialisation) offset by a smooth field that moves between the frames,
+    on a body that moves too. The root finder runs to convergence here; capped at a few
+    iterations (the quick preset's 4) the two also differ where neither has converged. (The
+    fallback where the guess misses: tests/test_heights.py.)"""
+    model, layout = small_body
+    config = ModelConfig(method="ours", uv_resolution=16, neighbours=8, decoder_hidden=32, body_prior=True,
+                         height_max_steps=32)
+    # The decoder reads no prior bias, so the context need not measure it.
+    context = build_context(model, layout, dataclasses.replace(config, body_prior=False))
+    k, channels = config.neighbours, config.frame_channels
+    decoder = SDFDecoder(config.decoder_hidden, config.feature_channels, zero_output=True)
+    params = {"params": {"decoder": decoder.init(jax.random.key(0), jnp.zeros((1, k, channels)), jnp.ones((1, k)),
+                                                 jnp.zeros((1, k)))["params"]}}
+    avatar = Avatar(params, context, config)
+    rest = np.asarray(model.v_template)
+
+    def frame(seed, phase):
+        pose = 0.1 * jax.random.normal(jax.random.key(seed), (75,))
+        offsets = 0.004 + 0.003 * np.sin(12.0 * rest[:, 1] + phase) * np.cos(9.0 * rest[:, 0])
+        features = np.zeros((model.num_vertices, channels), np.float32)
+        features[:, -1] = offsets
+        return jax.jit(posed_frame)(context, pose, jnp.asarray(features))
+
+    before, after = frame(1, 0.0), frame(2, 0.4)
+    full_bracket = jax.jit(lambda frame: avatar.encode(frame))
+    warm_bracket = jax.jit(lambda frame, guess: avatar.encode(frame, guess, 0.005))
+    guess = full_bracket(before)
+    full, warm = np.asarray(full_bracket(after)), np.asarray(warm_bracket(after, guess))
+    assert np.ptp(warm - np.asarray(guess)) > 2e-3  # the surface moved
+    # Where the k-NN's switching neighbours make the SDF jump, a line can cross twice within a
+    # millimetre; either crossing is a root.
+    assert np.mean(np.abs(warm - full) > 2e-5) < 1e-3
+    crossing = jax.jit(lambda dh: avatar.sdf(after, after.vertices + (warm + dh)[:, None] * after.normals))
+    assert bool(jnp.all((crossing(-2e-5) < 0) & (crossing(2e-5) >= 0)))
 
 
 def test_height_errors():

@@ -7,7 +7,12 @@ import optimistix as optx
 import pytest
 from jax.test_util import check_grads
 
-from autoavatar_jax.model.heights import IllinoisRegulaFalsi, signed_heights
+from autoavatar_jax.model.heights import (
+    IllinoisRegulaFalsi,
+    bracket_first_crossing,
+    bracket_near_guess,
+    signed_heights,
+)
 
 H_MIN, H_MAX = -0.02, 0.08
 R = 0.3
@@ -32,6 +37,7 @@ def _sphere_points(radius, n=200, seed=0):
     return jnp.asarray(CENTER + radius * d, jnp.float32), jnp.asarray(d, jnp.float32)
 
 
+bracket_first_crossing_jit = jax.jit(bracket_first_crossing, static_argnums=0)
 _heights_jit = jax.jit(
     signed_heights,
     static_argnums=0,
@@ -66,6 +72,63 @@ def test_no_crossing_is_h_min():
                             return_mask=True)
     assert not bool(found.any())
     np.testing.assert_array_equal(np.asarray(h), np.float32(H_MIN))
+
+
+# ------------------------------------------------------------------------- warm bracket
+
+
+def _warm_case():
+    """200 lines on spheres of four radii, their exact heights, and guesses that bracket the
+    crossing (within 4 mm) on the first 120 lines, miss it by 3 cm on 50, and claim no
+    crossing (h_min) on 30; plus 20 lines far outside, whose guess 0.0 has no sign change."""
+    radii = np.repeat([R - 0.01, R + 0.015, R - 0.05, R + 0.005], 50)
+    d = _directions(200, seed=3)
+    truth = R - radii
+    offsets = np.concatenate([np.random.default_rng(4).uniform(-0.004, 0.004, 120), np.full(50, 0.03),
+                              np.full(30, np.nan)])
+    guess = np.where(np.isnan(offsets), H_MIN, truth + np.nan_to_num(offsets))
+    far = _directions(20, seed=5)
+    v = np.concatenate([CENTER + radii[:, None] * d, CENTER + 5.0 * far])
+    n = np.concatenate([d, far])
+    guess = np.concatenate([guess, np.zeros(20)])
+    return (jnp.asarray(v, jnp.float32), jnp.asarray(n, jnp.float32), jnp.asarray(guess, jnp.float32),
+            np.concatenate([truth, np.full(20, H_MIN)]))
+
+
+@pytest.mark.parametrize("chunk", [None, 7])
+def test_warm_bracket_equals_the_full_bracket_and_falls_back_where_the_guess_misses(chunk):
+    v, n, guess, truth = _warm_case()
+    sdf = sphere_sdf(R)
+    full = bracket_first_crossing_jit(sdf, v, n)
+    warm = jax.jit(lambda v, n, g: bracket_near_guess(sdf, v, n, g, 0.005, H_MIN, H_MAX, chunk=chunk))(v, n, guess)
+    found, lower, upper = (np.asarray(x) for x in warm[:3])
+    np.testing.assert_array_equal(found, np.asarray(full[0]))
+    assert found[:200].all() and not found[200:].any()
+    assert np.all((lower[:200] <= truth[:200]) & (truth[:200] <= upper[:200]))
+    # Where the guess holds the crossing, the bracket is the guess's +- 5 mm, not a sample pair.
+    g = np.asarray(guess)[:120]
+    np.testing.assert_allclose(lower[:120], np.maximum(g - 0.005, H_MIN), atol=1e-7)
+    np.testing.assert_allclose(upper[:120], np.minimum(g + 0.005, H_MAX), atol=1e-7)
+    np.testing.assert_array_equal(lower[120:200], np.asarray(full[1])[120:200])
+    h = jax.jit(lambda v, n, g: signed_heights(sdf, v, n, guess=g, guess_half_width=0.005))(v, n, guess)
+    np.testing.assert_allclose(np.asarray(h), truth, atol=1e-6)
+
+
+def test_warm_bracket_evaluates_two_points_a_line_and_the_full_bracket_only_where_the_guess_misses():
+    v, n, guess, _ = _warm_case()
+    evaluated = []
+
+    def sdf(p):
+        jax.debug.callback(lambda q: evaluated.append(len(q)), p)
+        return jnp.linalg.norm(p - jnp.asarray(CENTER), axis=-1) - R
+
+    run = jax.jit(lambda v, n, g: bracket_near_guess(sdf, v, n, g, 0.005, H_MIN, H_MAX, chunk=40))
+    jax.block_until_ready(run(v[:120], n[:120], guess[:120]))
+    assert evaluated == [240]
+    evaluated.clear()
+    # 100 lines miss: three loop passes of 40 lines and 5 samples each.
+    jax.block_until_ready(run(v, n, guess))
+    assert evaluated == [440, 200, 200, 200]
 
 
 # ------------------------------------------------------------------------ several crossings

@@ -299,12 +299,16 @@ def frame_sdf(decode, frame: Frame, points, neighbours: int):
     return decode(frame.features[indices], distance, cosine)
 
 
-def encode_heights(sdf, vertices, normals, config: ModelConfig):
+def encode_heights(sdf, vertices, normals, config: ModelConfig, guess=None, guess_half_width: float = 0.0):
     """The signed heights (N,) of the surface of sdf ((P,3) -> (P,)) along the lines
     vertices (N,3) + h normals (N,3), h in [h_min, h_max]: what the next autoregressive step
-    reads (Sec. 3.2 of the paper)."""
+    reads (Sec. 3.2 of the paper). With guess (N,) and guess_half_width > 0 (metres) the
+    root find brackets near the guess first (`heights.bracket_near_guess`)."""
+    if guess_half_width <= 0.0:
+        guess = None
     return signed_heights(sdf, vertices, normals, config.h_min, config.h_max,
-                          max_steps=config.height_max_steps, atol=config.height_atol, rtol=0.0)
+                          max_steps=config.height_max_steps, atol=config.height_atol, rtol=0.0,
+                          guess=guess, guess_half_width=guess_half_width)
 
 
 def body_distance(distance, cosine, width: float, offsets=0.0):

@@ -100,9 +100,11 @@ class Avatar:
         offsets = frame.features[:, self.config.feature_channels] if self.config.body_prior else None
         return weights, project_features(weights, frame.features), offsets
 
-    def encode(self, frame: Frame):
-        """The frame's surface as signed heights (N,) along its own posed body's normals."""
-        return encode_heights(lambda points: self.sdf(frame, points), frame.vertices, frame.normals, self.config)
+    def encode(self, frame: Frame, guess=None, guess_half_width: float = 0.0):
+        """The frame's surface as signed heights (N,) along its own posed body's normals;
+        guess (N,) and guess_half_width as for `encode_heights`."""
+        return encode_heights(lambda points: self.sdf(frame, points), frame.vertices, frame.normals, self.config,
+                              guess, guess_half_width)
 
     def heights_of(self, sdf, pose):
         """Any surface sdf ((P,3) -> (P,)) as this avatar's signed heights (N,) along its body
@@ -110,14 +112,16 @@ class Avatar:
         posed, normals = posed_body(self.context, pose)
         return encode_heights(sdf, posed.vertices, normals, self.config)
 
-    def step(self, heights, poses, reference=None, hold=True):
+    def step(self, heights, poses, reference=None, hold=True, warm_bracket: float = 0.0):
         """One autoregressive step: (the predicted Frame, the next history (T,N)), which drops
         the oldest heights and appends the prediction re-encoded; reference and hold as for
-        `frame`. Methods that read no heights pass the history on unchanged."""
+        `frame`. Methods that read no heights pass the history on unchanged. warm_bracket > 0
+        (metres) re-encodes near the latest heights of the history first
+        (`heights.bracket_near_guess`)."""
         frame = self.frame(heights, poses, reference, hold)
         if not self.config.uses_heights:
             return frame, heights
-        return frame, shift_history(heights, self.encode(frame))
+        return frame, shift_history(heights, self.encode(frame, heights[-1], warm_bracket))
 
 
 def shift_history(heights, latest):
@@ -136,7 +140,7 @@ class Rollout(NamedTuple):
 
 
 def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, observe=None,
-            keep_frames: bool = True, checkpoint: bool = False) -> Rollout:
+            keep_frames: bool = True, checkpoint: bool = False, warm_bracket: float = 0.0) -> Rollout:
     """Autoregressive predictions of the K frames after a history: a `lax.scan` of
     `Avatar.step`. `jax.vmap` it over starts.
 
@@ -146,6 +150,8 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
     features. observe(frame, r) -> pytree, called on every step's frame inside the scan (a
     training loss); checkpoint rematerialises each step in the backward pass, so
     differentiating the rollout (through each re-encoding's root find) keeps one step's memory.
+    warm_bracket > 0 (metres) brackets each re-encoding near the step's latest history first,
+    as evaluation does; training re-encodes with the full bracket.
     """
     frames = avatar.config.pose_frames
     steps = poses.shape[0] - frames + 1
@@ -160,7 +166,7 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
     def step(carry, r):
         heights, reference = carry
         window = jax.lax.dynamic_slice_in_dim(poses, r, frames)
-        frame, next_heights = avatar.step(heights, window, reference, hold=r > 0)
+        frame, next_heights = avatar.step(heights, window, reference, hold=r > 0, warm_bracket=warm_bracket)
         if hold_extremities:
             # The first step holds nothing and becomes the reference of the later ones.
             reference = jnp.where(r == 0, frame.features, reference)

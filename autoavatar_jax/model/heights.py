@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-__all__ = ["IllinoisRegulaFalsi", "bracket_first_crossing", "signed_heights"]
+__all__ = ["IllinoisRegulaFalsi", "bracket_first_crossing", "bracket_near_guess", "signed_heights"]
 
 # points (P,3) -> SDF values (P,), negative inside.
 SdfFn = Callable[[jax.Array], jax.Array]
@@ -200,6 +200,56 @@ def bracket_first_crossing(
     return found, hs[k], hs[k + 1], f_lower, f_upper
 
 
+def bracket_near_guess(
+    sdf_fn: SdfFn,
+    vertices: jax.Array,
+    normals: jax.Array,
+    guess: jax.Array,
+    half_width: float,
+    h_min: float = -0.02,
+    h_max: float = 0.08,
+    num_samples: int = 5,
+    chunk: int | None = None,
+):
+    """`bracket_first_crossing`'s outputs (each (N,)) from a guess (N,) of the heights, such
+    as the previous frame's: the bracket [guess - half_width, guess + half_width] (within
+    [h_min, h_max]) where it holds an inside -> outside sign change and the guess is a
+    crossing (> h_min); `bracket_first_crossing` on every other line, `chunk` lines per
+    call (default N / 32: a few lines miss in a typical frame) in a loop that runs as often
+    as there are such lines, and never when there are none. Two SDF evaluations a line
+    instead of num_samples where the surface moved less than half_width.
+
+    A line whose surface crosses more than once can keep a later crossing than the first one
+    `bracket_first_crossing` would find; `evaluate` reports how far the two encodings differ.
+    """
+    vertices = jax.lax.stop_gradient(vertices)
+    normals = jax.lax.stop_gradient(normals)
+    guess = jax.lax.stop_gradient(guess)
+    n = vertices.shape[0]
+    dtype = jnp.result_type(vertices.dtype, normals.dtype)
+    lower = jnp.clip(guess - half_width, h_min, h_max).astype(dtype)
+    upper = jnp.clip(guess + half_width, h_min, h_max).astype(dtype)
+    ends = jnp.concatenate([vertices + lower[:, None] * normals, vertices + upper[:, None] * normals])
+    f = jax.lax.stop_gradient(sdf_fn(ends)).astype(dtype).reshape(2, n)
+    f_lower, f_upper = f[0], f[1]
+    found = (guess > h_min) & (f_lower < 0) & (f_upper >= 0)
+    chunk = min(n, max(1, n // 32) if chunk is None else chunk)
+
+    def cold(state):
+        todo, found, lower, upper, f_lower, f_upper = state
+        # The next `chunk` lines still to bracket; index n (out of range) pads the last call.
+        (lines,) = jnp.nonzero(todo, size=chunk, fill_value=n)
+        take = jnp.minimum(lines, n - 1)
+        cold_found, cold_lower, cold_upper, cold_f_lower, cold_f_upper = bracket_first_crossing(
+            sdf_fn, vertices[take], normals[take], h_min, h_max, num_samples)
+        put = lambda x, y: x.at[lines].set(y.astype(x.dtype), mode="drop")  # noqa: E731
+        return (put(todo, jnp.zeros_like(cold_found)), put(found, cold_found), put(lower, cold_lower),
+                put(upper, cold_upper), put(f_lower, cold_f_lower), put(f_upper, cold_f_upper))
+
+    state = jax.lax.while_loop(lambda state: jnp.any(state[0]), cold, (~found, found, lower, upper, f_lower, f_upper))
+    return state[1:]
+
+
 def signed_heights(
     sdf_fn: SdfFn,
     vertices: jax.Array,
@@ -211,6 +261,8 @@ def signed_heights(
     rtol: float | None = None,
     atol: float | None = None,
     return_mask: bool = False,
+    guess: jax.Array | None = None,
+    guess_half_width: float = 0.005,
 ) -> jax.Array | tuple[jax.Array, jax.Array]:
     """Signed heights ``(N,)`` of the zero level set of ``sdf_fn`` along the vertex normals.
 
@@ -229,6 +281,9 @@ def signed_heights(
         rtol, atol: tolerance on the height, ``atol + rtol * |h|`` (metres); defaults
             ``1e-6, 1e-7`` in float32 and ``1e-10, 1e-12`` in float64.
         return_mask: also return ``found`` ``(N,)`` bool, True where a crossing was bracketed.
+        guess: ``(N,)`` heights near the expected ones (the previous frame's): the bracket
+            comes from ``bracket_near_guess`` with ``guess_half_width`` (metres) instead of
+            ``num_samples`` samples on every line.
 
     Returns:
         Heights ``(N,)`` in ``[h_min, h_max]`` (and ``found`` if ``return_mask``).
@@ -249,9 +304,14 @@ def signed_heights(
     rtol = d_rtol if rtol is None else rtol
     atol = d_atol if atol is None else atol
 
-    found, lower, upper, f_lower, f_upper = bracket_first_crossing(
-        sdf_fn, vertices, normals, h_min, h_max, num_samples
-    )
+    if guess is None:
+        found, lower, upper, f_lower, f_upper = bracket_first_crossing(
+            sdf_fn, vertices, normals, h_min, h_max, num_samples
+        )
+    else:
+        found, lower, upper, f_lower, f_upper = bracket_near_guess(
+            sdf_fn, vertices, normals, jnp.asarray(guess, dtype), guess_half_width, h_min, h_max, num_samples
+        )
     # Lines without a crossing solve h - h_min = 0 on [h_min - d, h_min + d].
     half = jnp.asarray(0.5 * (h_max - h_min), dtype)
     h_min_arr = jnp.asarray(h_min, dtype)
