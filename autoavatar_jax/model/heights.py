@@ -19,6 +19,11 @@ position of the zero crossing of the SDF along the line ``v_i + h n_i``, ``h in 
    * as with any sampling, two crossings between neighbouring samples (a sliver thinner than
      the sample spacing, 2.5 cm for the paper's range and 5 samples) are not seen.
 
+   Given a guess of the heights (the previous frame's, in an evaluation rollout),
+   :func:`bracket_near_guess` brackets within a few millimetres of it first, with two SDF
+   values a line, and samples the whole range only on the lines where that holds no
+   inside -> outside change.
+
 2. **Refinement** of each bracket with the Illinois variant of regula falsi (a bracketing
    secant method, the paper's "iterative secant method as in DVR"), written as an optimistix
    root finder (:class:`IllinoisRegulaFalsi`; optimistix has no secant solver). The solve is
