@@ -225,7 +225,8 @@ def bracket_near_guess(
     instead of num_samples where the surface moved less than half_width.
 
     A line whose surface crosses more than once can keep a later crossing than the first one
-    `bracket_first_crossing` would find; `evaluate` reports how far the two encodings differ.
+    `bracket_first_crossing` would find; `benchmarks/evaluation_cost.py` reports how far the
+    two brackets' rollouts differ.
     """
     vertices = jax.lax.stop_gradient(vertices)
     normals = jax.lax.stop_gradient(normals)
@@ -240,18 +241,17 @@ def bracket_near_guess(
     found = (guess > h_min) & (f_lower < 0) & (f_upper >= 0)
     chunk = min(n, max(1, n // 32) if chunk is None else chunk)
 
-    def cold(state):
-        todo, found, lower, upper, f_lower, f_upper = state
+    def bracket_missed_lines(state):
+        todo = state[0]
         # The next `chunk` lines still to bracket; index n (out of range) pads the last call.
         (lines,) = jnp.nonzero(todo, size=chunk, fill_value=n)
         take = jnp.minimum(lines, n - 1)
-        cold_found, cold_lower, cold_upper, cold_f_lower, cold_f_upper = bracket_first_crossing(
-            sdf_fn, vertices[take], normals[take], h_min, h_max, num_samples)
+        full = bracket_first_crossing(sdf_fn, vertices[take], normals[take], h_min, h_max, num_samples)
         put = lambda x, y: x.at[lines].set(y.astype(x.dtype), mode="drop")  # noqa: E731
-        return (put(todo, jnp.zeros_like(cold_found)), put(found, cold_found), put(lower, cold_lower),
-                put(upper, cold_upper), put(f_lower, cold_f_lower), put(f_upper, cold_f_upper))
+        return (put(todo, jnp.zeros_like(full[0])),) + tuple(put(x, y) for x, y in zip(state[1:], full))
 
-    state = jax.lax.while_loop(lambda state: jnp.any(state[0]), cold, (~found, found, lower, upper, f_lower, f_upper))
+    state = jax.lax.while_loop(lambda state: jnp.any(state[0]), bracket_missed_lines,
+                               (~found, found, lower, upper, f_lower, f_upper))
     return state[1:]
 
 
