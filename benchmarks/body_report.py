@@ -1,6 +1,7 @@
-"""Synthetic body statistics and LBS timings, printed as JSON.
+"""The built-in body: its size, what its conversion measured, how cleanly it poses, UV
+round trips and LBS timings, printed as JSON.
 
-python benchmarks/body_report.py [--num-vertices 7000]
+python benchmarks/body_report.py [--num-vertices 6890]
 """
 
 from __future__ import annotations
@@ -12,10 +13,18 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import trimesh
 
 from autoavatar_jax.body.model import lbs
-from autoavatar_jax.body.synthetic import everyday_poses, flipped_faces, synthetic_body
+from autoavatar_jax.body.synthetic import (
+    BUILT_IN_SIZES,
+    everyday_poses,
+    flipped_faces,
+    synthetic_body,
+    synthetic_body_report,
+)
 from autoavatar_jax.body.uv import from_uv, rasterize, to_uv, uv_coverage
+from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 
 
 def timed(fn, *args, repeats=20):
@@ -28,16 +37,21 @@ def timed(fn, *args, repeats=20):
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--num-vertices", type=int, default=7000)
+    parser.add_argument("--num-vertices", type=int, default=6890, choices=BUILT_IN_SIZES)
     args = parser.parse_args()
 
     start = time.perf_counter()
     model, layout = synthetic_body(args.num_vertices)
-    build_seconds = time.perf_counter() - start
+    load_seconds = time.perf_counter() - start
+    vertices = np.asarray(model.v_template)
+    mesh = trimesh.Trimesh(vertices, np.asarray(model.faces), process=False)
 
     poses = everyday_poses()
     flipped = np.asarray(flipped_faces(model, jnp.asarray(np.stack(list(poses.values())))))
-    vertices = np.asarray(model.v_template)
+    dfaust_flipped = {
+        name: float(np.asarray(flipped_faces(model, jnp.asarray(motion(name), jnp.float32))).mean(axis=1).max())
+        for name in DEFAULT_LENGTHS
+    }
     smooth = np.stack([np.sin(4 * np.pi * vertices[:, 0]) * np.cos(4 * np.pi * vertices[:, 1]),
                        np.cos(4 * np.pi * vertices[:, 2] + vertices[:, 1])], axis=1)
     uv = {}
@@ -61,10 +75,17 @@ def main():
         "device": str(jax.devices()[0]),
         "vertices": model.num_vertices,
         "faces": int(model.faces.shape[0]),
-        "build_seconds": round(build_seconds, 2),
-        "height_m": float(vertices[:, 1].max() - vertices[:, 1].min()),
+        "uv_vertices": int(len(layout.verts_uv)),
+        "load_seconds": round(load_seconds, 3),
+        "height_m": float(np.ptp(vertices[:, 1])),
+        "volume_m3": float(mesh.volume),
+        "watertight": bool(mesh.is_watertight),
+        "winding_consistent": bool(mesh.is_winding_consistent),
+        "euler_number": int(mesh.euler_number),
+        "conversion": synthetic_body_report(args.num_vertices),
         "flipped_face_fraction": {k: float(v) for k, v in zip(poses, flipped.mean(axis=1))},
         "flipped_face_fraction_all_poses": float(flipped.mean()),
+        "dfaust_motions_worst_frame_flipped_fraction": dfaust_flipped,
         "uv": uv,
         **timings,
     }, indent=2))

@@ -82,14 +82,14 @@ def pytest_unconfigure(config):
 
 @pytest.fixture(scope="session")
 def synthetic():
-    """The default synthetic body (model, layout), built once per test session."""
+    """The default built-in body (model, layout), 6890 vertices."""
     return synthetic_body()
 
 
 @pytest.fixture(scope="session")
 def small_body():
-    """A coarse synthetic body (about 2500 vertices) for tests that write 4D data."""
-    return synthetic_body(num_vertices=2500, voxel_size=0.008)
+    """The built-in body's coarse copy (2500 vertices) for tests that write 4D data or train."""
+    return synthetic_body(2500)
 
 
 @pytest.fixture(scope="session")

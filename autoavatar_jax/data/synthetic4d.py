@@ -37,7 +37,7 @@ from autoavatar_jax import files
 from autoavatar_jax.body.io import save_body_model
 from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel
 from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from autoavatar_jax.body.synthetic import synthetic_body
+from autoavatar_jax.body.synthetic import BUILT_IN_SIZES, synthetic_body
 from autoavatar_jax.body.uv import UVLayout, save_obj_uv
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, FPS, UNSEEN_MOTIONS, motion
@@ -277,7 +277,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=None, help="cap every sequence at N frames")
     parser.add_argument("--sequences", type=str, default=None, help="comma-separated subset of the 14 DFaust motions")
-    parser.add_argument("--num-vertices", type=int, default=7000, help="body template vertex count")
+    parser.add_argument("--num-vertices", type=int, default=6890, choices=BUILT_IN_SIZES,
+                        help="the built-in body's vertex count")
     args = parser.parse_args(argv)
     sequences = args.sequences.split(",") if args.sequences else None
     try:
