@@ -112,11 +112,12 @@ def _soft_tissue_colors(vertices, body_vertices, body_faces, vmax: float) -> np.
     return error_colors(closest_distances(vertices, body_vertices, body_faces), vmax, cmap="YlOrRd")
 
 
-def render_comparison(path: Path, scan, predictions: dict, body, label: str, vmax: float = 0.02) -> None:
+def render_comparison(path: Path, scan, predictions: dict, body, label: str, vmax: float = 0.02,
+                      width: int = 600, height: int = 800) -> None:
     """One PNG: the scan then each method's prediction of the same frame, coloured by
-    distance to the fitted body (vmax metres saturates)."""
+    distance to the fitted body (vmax metres saturates), each panel width x height pixels."""
     meshes = [scan] + list(predictions.values())
-    camera = camera_for([m[0] for m in meshes if len(m[0])])
+    camera = camera_for([m[0] for m in meshes if len(m[0])], width=width, height=height)
     images = [render_mesh(scan[0], scan[1], camera)]
     images += [render_mesh(v, f, camera, vertex_colors=_soft_tissue_colors(v, *body, vmax) if len(v) else None)
                for v, f in predictions.values()]

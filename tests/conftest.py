@@ -26,6 +26,7 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from autoavatar_jax.body.synthetic import synthetic_body  # noqa: E402
+from capsule_body import capsule_body  # noqa: E402
 
 SEQUENCES = ["jumping_jacks", "chicken_wings", "one_leg_jump"]
 SUBJECT_FRAMES = 12
@@ -88,8 +89,8 @@ def synthetic():
 
 @pytest.fixture(scope="session")
 def small_body():
-    """The built-in body's coarse copy (2500 vertices) for tests that write 4D data or train."""
-    return synthetic_body(2500)
+    """The capsule mannequin (about 2500 vertices) for tests that write 4D data or train."""
+    return capsule_body(num_vertices=2500, voxel_size=0.008)
 
 
 @pytest.fixture(scope="session")

@@ -19,8 +19,8 @@ J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
 
 
 @pytest.fixture(scope="module", params=BUILT_IN_SIZES)
-def body(request, synthetic, small_body):
-    return {6890: synthetic, 2500: small_body}[request.param]
+def body(request, synthetic):
+    return synthetic if request.param == 6890 else synthetic_body(request.param)
 
 
 def test_template_is_a_single_closed_genus_zero_surface_wound_outwards(body):
