@@ -130,7 +130,9 @@ class EvaluationConfig:
         if self.every < 1:
             raise ValueError(f"evaluation.every must be a positive number of frames, got {self.every}")
         if not self.warm_bracket >= 0.0:
-            raise ValueError(f"evaluation.warm_bracket must be a non-negative distance in metres, got {self.warm_bracket}")
+            raise ValueError(
+                f"evaluation.warm_bracket must be a non-negative distance in metres, got {self.warm_bracket}"
+            )
         ratio = self.mesh_resolution // self.start_resolution
         if self.mesh_resolution % self.start_resolution or ratio < 1 or ratio & (ratio - 1):
             raise ValueError(f"evaluation.mesh_resolution must be {self.start_resolution} times a power of two "

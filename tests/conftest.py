@@ -24,9 +24,9 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+from capsule_body import capsule_body  # noqa: E402
 
 from autoavatar_jax.body.synthetic import synthetic_body  # noqa: E402
-from capsule_body import capsule_body  # noqa: E402
 
 SEQUENCES = ["jumping_jacks", "chicken_wings", "one_leg_jump"]
 SUBJECT_FRAMES = 12

@@ -55,7 +55,8 @@ def test_a_man_in_smpls_rest_pose_y_up_facing_z(synthetic):
     # Legs slightly apart: the ankles wider than the hips.
     assert joints[J["left_ankle"], 0] > joints[J["left_hip"], 0] > 0.05
     # Left-right symmetric, as MakeHuman's base mesh is.
-    mirrored = joints[[J[n.replace("left", "@").replace("right", "left").replace("@", "right")] for n in SMPL_JOINT_NAMES]]
+    swapped = [n.replace("left", "@").replace("right", "left").replace("@", "right") for n in SMPL_JOINT_NAMES]
+    mirrored = joints[[J[n] for n in swapped]]
     np.testing.assert_allclose(mirrored * [-1, 1, 1], joints, atol=1e-3)
     nose = v[np.argmax(v[:, 2] * (v[:, 1] > joints[J["head"], 1]))]
     assert abs(nose[0]) < 0.01 and nose[2] > joints[J["head"], 2] + 0.05

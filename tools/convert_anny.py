@@ -54,7 +54,8 @@ from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS  # noqa: E4
 
 DEFAULT_OUT = REPO / "autoavatar_jax" / "body" / "assets" / "makehuman_male_6890.npz"
 
-# The subject: an adult man (anny: gender 0 is male, 1 female) of DFaust 50002's stocky build (anny's phenotype parameters).
+# The subject, in anny's phenotype parameters (gender 0 is male, 1 female): an adult man of
+# DFaust 50002's stocky build, 1.75 m.
 SUBJECT_PHENOTYPE = dict(gender=0.0, age=0.55, muscle=0.65, weight=0.65, height=0.5, proportions=0.5)
 # The shape space around him: men of any adult age, build, height and proportions.
 SAMPLE_RANGES = dict(
@@ -379,7 +380,8 @@ def convert(samples, seed, target_vertices, arm_angle_deg, num_betas, neighbours
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
-    parser.add_argument("--samples", type=int, default=256, help="shapes sampled to fit the regressor and the directions")
+    parser.add_argument("--samples", type=int, default=256,
+                        help="shapes sampled to fit the regressor and the directions")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--vertices", type=int, default=6890, help="vertex count to decimate to")
     parser.add_argument("--arm-angle", type=float, default=5.0, help="upper arms' angle below horizontal, degrees")
