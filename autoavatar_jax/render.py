@@ -378,7 +378,7 @@ def plot_error_vs_rollout(results: Mapping, path, metrics=("scan_to_pred_mm", "v
             ax = axes[row, column]
             ticks = set()
             for method, by_metric in results.get(name, {}).items():
-                steps, values = _finite_series(by_metric.get(metric, {}))
+                steps, values = _finite_series(by_metric.get(metric) or {})
                 if steps:
                     color, marker = style[method]
                     ax.plot(steps, values, color=color, marker=marker, label=method)

@@ -162,8 +162,9 @@ def test_plot_error_vs_rollout(tmp_path):
             "pose_dpose": {"scan_to_pred_mm": {"1": 3.5, "2": 3.7, "4": 3.8, "8": float("nan")},
                            "volume_change_mse": {"2": 0.3}},
         },
-        # Two methods missing altogether.
-        "extrapolation": {"autoavatar": {"scan_to_pred_mm": {"1": 4.0, "16": 6.0}}},
+        # Two methods missing altogether, and one with no volume metric at all (a set too short
+        # for any start records None there, as the evaluation writes it).
+        "extrapolation": {"autoavatar": {"scan_to_pred_mm": {"1": 4.0, "16": 6.0}, "volume_change_mse": None}},
     }
     path = tmp_path / "plots" / "rollout.png"
     plot_error_vs_rollout(results, path)
