@@ -1,7 +1,9 @@
 """The built-in body: its size, what its conversion measured, how cleanly it poses, UV
 round trips and LBS timings, printed as JSON.
 
-python benchmarks/body_report.py [--num-vertices 6890]
+python benchmarks/body_report.py [--num-vertices 6890] [--render docs/figures/built_in_body.png]
+
+--render also writes a picture of the body at rest (front and side) and in three poses.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
+from autoavatar_jax import render
 from autoavatar_jax.body.model import lbs
 from autoavatar_jax.body.synthetic import (
     BUILT_IN_SIZES,
@@ -35,9 +38,22 @@ def timed(fn, *args, repeats=20):
     return (time.perf_counter() - start) / repeats
 
 
+def write_render(path, model, poses):
+    """Rest pose from the front and the side, then a squat, a running stride and a twist."""
+    shown = [("rest", np.zeros(75, np.float32), 0.0), ("rest, side", np.zeros(75, np.float32), 90.0)]
+    shown += [(name.replace("_", " "), poses[name], 25.0) for name in ("squat", "running_stride", "torso_twist_bend")]
+    images = []
+    for _, pose, azimuth in shown:
+        vertices = np.asarray(lbs(model, jnp.asarray(pose)).vertices)
+        camera = render.camera_for(vertices, width=480, height=720, azimuth_deg=azimuth)
+        images.append(render.render_mesh(vertices, np.asarray(model.faces), camera))
+    render.save_png(path, render.side_by_side(images, [label for label, _, _ in shown]))
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--num-vertices", type=int, default=6890, choices=BUILT_IN_SIZES)
+    parser.add_argument("--render", type=str, default=None, help="PNG of the body at rest and in three poses")
     args = parser.parse_args()
 
     start = time.perf_counter()
@@ -70,6 +86,9 @@ def main():
     for batch in (1, 64):
         p = 0.3 * jax.random.normal(key, (batch, 75))
         timings[f"lbs_batch{batch}_ms"] = 1e3 * timed(pose_lbs, p)
+
+    if args.render:
+        write_render(args.render, model, poses)
 
     print(json.dumps({
         "device": str(jax.devices()[0]),
