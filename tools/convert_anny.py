@@ -12,8 +12,8 @@ written here. What the conversion does, in order:
    phenotype (gender, age, muscle, weight, height, proportions in [0,1]). The subject's
    phenotype is the template; `--samples` random male adults around it span the shape space.
 2. Surface. anny's default topology is closed (eye sockets and mouth already sealed) but
-   carries the eyeballs and the teeth-and-tongue as separate shells: only the body's
-   component is kept.
+   carries the two eyeballs and a 226-vertex shell inside the mouth as separate components:
+   only the body's is kept.
 3. Rest pose. MakeHuman stands in an A-pose, elbows bent forward. Each shape is reposed by
    linear blend skinning of its own 104-bone rig into SMPL's: upper arms turned to
    `--arm-angle` below horizontal, forearms straightened along them. Then the axes become
