@@ -146,8 +146,9 @@ def load_anny(samples: int, seed: int):
     )
 
 
-def body_component(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    """(kept vertex ids (N',), faces (F',3) into them) of the largest connected component."""
+def body_component(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The largest connected component of faces (F,3): (its vertex ids (N',), its faces (F',3)
+    indexing them, which of the F faces it keeps (F,) bool)."""
     labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(faces), len(faces))
     largest = np.bincount(labels).argmax()
     kept_faces = faces[labels == largest]
@@ -276,6 +277,7 @@ def fit_regressor(vertices, joints, neighbours, ridge, held_out):
 
 
 def convert(samples, seed, target_vertices, arm_angle_deg, num_betas, neighbours, ridge, held_out):
+    """The converted body's arrays (the .npz's fields), `report` a JSON string of its errors."""
     started = time.time()
     asset = load_anny(samples, seed)
     print(f"anny {asset['version']}: {asset['vertices'].shape[1]} vertices, {len(asset['bone_labels'])} bones, "
