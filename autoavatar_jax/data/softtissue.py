@@ -38,18 +38,25 @@ class Region:
     anisotropy: tuple = (1.0, 1.0, 1.0)
 
 
-def default_regions() -> tuple[Region, ...]:
-    """The synthetic subject's regions, placed on the synthetic body's template."""
+def default_regions(pelvis=(0.0, 0.0, 0.0)) -> tuple[Region, ...]:
+    """The synthetic subject's regions for a body whose rest pelvis joint is at `pelvis` (3,):
+    each centre is an offset from it, so the regions follow a body wherever its origin is."""
+    x0, y0, z0 = (float(c) for c in pelvis)
+
+    def at(x, y, z):
+        return (x0 + x, y0 + y, z0 + z)
+
     regions = [
-        Region("belly", (0.0, -0.12, 0.11), 0.13, "spine1", 3.0, 0.15, ("spine1", "spine2", "pelvis")),
+        Region("belly", at(0.0, 0.10, 0.09), 0.13, "spine1", 3.0, 0.15, ("spine1", "spine2", "pelvis")),
     ]
     for side, s in (("left", 1.0), ("right", -1.0)):
         regions += [
-            Region(f"{side}_chest", (s * 0.08, 0.14, 0.10), 0.09, "spine3", 3.6, 0.2, ("spine3", "spine2")),
-            Region(f"{side}_buttock", (s * 0.075, -0.30, -0.11), 0.10, "pelvis", 3.2, 0.2, ("pelvis", f"{side}_hip")),
-            Region(f"{side}_thigh", (s * 0.10, -0.48, 0.0), 0.13, f"{side}_hip", 4.5, 0.25, (f"{side}_hip",),
+            Region(f"{side}_chest", at(s * 0.08, 0.36, 0.08), 0.09, "spine3", 3.6, 0.2, ("spine3", "spine2")),
+            Region(f"{side}_buttock", at(s * 0.075, -0.08, -0.13), 0.10, "pelvis", 3.2, 0.2,
+                   ("pelvis", f"{side}_hip")),
+            Region(f"{side}_thigh", at(s * 0.10, -0.26, -0.02), 0.13, f"{side}_hip", 4.5, 0.25, (f"{side}_hip",),
                    (1.0, 1.6, 1.0)),
-            Region(f"{side}_upper_arm", (s * 0.31, 0.22, -0.03), 0.12, f"{side}_shoulder", 5.0, 0.3,
+            Region(f"{side}_upper_arm", at(s * 0.31, 0.44, -0.05), 0.12, f"{side}_shoulder", 5.0, 0.3,
                    (f"{side}_shoulder",), (1.6, 1.0, 1.0)),
         ]
     return tuple(regions)
@@ -88,13 +95,13 @@ def simulate(
     oscillator's state in its bone frame. `gain` scales the inertial forcing (1 would be a
     point mass on a spring); displacements saturate smoothly at `limit` metres.
     """
-    regions = default_regions() if regions is None else regions
+    rest_joints = np.asarray(model.rest_joints(), np.float64)
+    regions = default_regions(rest_joints[J["pelvis"]]) if regions is None else regions
     poses = np.asarray(poses, np.float64)
     t_count = len(poses)
     dt = 1.0 / fps
     frames = np.asarray(joint_frames(model, poses), np.float64)
     bones = [J[r.bone] for r in regions]
-    rest_joints = np.asarray(model.rest_joints(), np.float64)
     # The region centre rides rigidly on its bone; its world acceleration, seen from the bone,
     # drives the tissue (which, by inertia, moves the opposite way).
     local_centre = np.stack([np.asarray(r.centre) - rest_joints[b] for r, b in zip(regions, bones)])
