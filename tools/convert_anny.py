@@ -3,7 +3,7 @@
     python -m pip install -e '.[convert]'       # anny (and torch with it), pymeshlab
     python tools/convert_anny.py                                  # the default body, 6890 vertices
     python tools/convert_anny.py --vertices 2500 \
-        --out autoavatar_jax/body/assets/makehuman_male_2500.npz   # the tests' coarse copy
+        --out autoavatar_jax/body/assets/makehuman_male_2500.npz   # a coarse copy for quick runs
 
 The package never imports this script, anny, torch or pymeshlab: it reads only the `.npz`
 written here. What the conversion does, in order:

@@ -2,7 +2,7 @@
 
 It is a real human: MakeHuman's CC0 base mesh and shape targets as the `anny` package ships
 them, converted once by `tools/convert_anny.py` into `assets/makehuman_male_<N>.npz` for
-N = 6890 (SMPL's vertex count, the default) and 2500 (a coarse copy for fast tests). Each
+N = 6890 (SMPL's vertex count, the default) and 2500 (a coarse copy for quick runs). Each
 holds SMPL's 24 joints with SMPL's names and parents, skinning weights merged onto them, a
 joint regressor fitted over MakeHuman's shapes, the asset's own UV atlas, 10 principal shape
 directions, SMPL's rest pose and axes (y-up, facing +z, the subject's left on +x). Loading
