@@ -50,6 +50,7 @@ import trimesh
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from autoavatar_jax import files  # noqa: E402
 from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS  # noqa: E402
 
 DEFAULT_OUT = REPO / "autoavatar_jax" / "body" / "assets" / "makehuman_male_6890.npz"
@@ -395,10 +396,7 @@ def main(argv=None):
     arrays = convert(
         args.samples, args.seed, args.vertices, args.arm_angle, args.betas, args.neighbours, args.ridge, args.held_out
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    partial = args.out.with_name(args.out.name + ".partial.npz")
-    np.savez_compressed(partial, **arrays)
-    partial.replace(args.out)
+    files.write_npz(args.out, arrays, compressed=True)
     print(json.dumps(json.loads(str(arrays["report"])), indent=2))
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)")
 
