@@ -26,6 +26,7 @@ from autoavatar_jax.meshing import MeshResult, grid_for_box, mesh_sdf
 from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_prediction_mm, volume_change_mse
 from autoavatar_jax.model.autoavatar import Frame, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, Rollout, rollout
+from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.sharding import replicate, shard_leading
 
 
@@ -122,10 +123,11 @@ def frame_mesh(avatar: Avatar, frame: Frame, settings: EvaluationConfig) -> Mesh
                     lipschitz=settings.lipschitz)
 
 
-def height_errors(predicted, truth, h_min: float):
+def height_errors(predicted, truth, h_min: float, h_max: float):
     """Mean |predicted - truth| (K,) per step over the vertices where the ground truth found a
-    crossing; predicted, truth (S,K,N). A cheap diagnostic beside the mesh metrics."""
-    valid = truth > h_min
+    crossing (`heights.crossed`); predicted, truth (S,K,N). A cheap diagnostic beside the mesh
+    metrics."""
+    valid = crossed(truth, h_min, h_max)
     return jnp.sum(jnp.abs(predicted - truth) * valid, axis=(0, 2)) / jnp.maximum(jnp.sum(valid, axis=(0, 2)), 1)
 
 

@@ -48,12 +48,17 @@ class TrainState:
     nonfinite: jax.Array
 
 
-def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Adam at the stage 1 rate, dropping to the stage 2 rate when fine-tuning starts."""
-    schedule = optax.piecewise_constant_schedule(
-        config.learning_rate, {config.stage1_steps: config.finetune_learning_rate / config.learning_rate}
-    )
-    return optax.adam(schedule)
+def make_optimizer(config: TrainConfig, stage: int = 1) -> optax.GradientTransformation:
+    """Adam at the stage's rate: learning_rate in stage 1, finetune_learning_rate in stage 2.
+    Both stages' states have one structure; stage 2 starts from a fresh one (`fresh_at_stage_2`)."""
+    return optax.adam(config.learning_rate if stage == 1 else config.finetune_learning_rate)
+
+
+def fresh_at_stage_2(optimizer: optax.GradientTransformation, opt_state, params, step, config: TrainConfig):
+    """opt_state, or a freshly initialised one at the first step of stage 2: the original
+    implementation fine-tunes as a second run from the stage-1 weights, with new Adam moments."""
+    fresh = optimizer.init(params)
+    return jax.tree_util.tree_map(lambda new, old: jnp.where(step == config.stage1_steps, new, old), fresh, opt_state)
 
 
 def _init_params(key, context: BodyContext, config: ModelConfig):

@@ -34,7 +34,8 @@ from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.model.autoavatar import METHODS, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, rollout
 from autoavatar_jax.model.losses import LossWeights, igr_loss
-from autoavatar_jax.runs import MetricsLog, RunDir, TrainState, init_state, make_optimizer, run_record
+from autoavatar_jax.runs import (MetricsLog, RunDir, TrainState, fresh_at_stage_2, init_state, make_optimizer,
+                                 run_record)
 from autoavatar_jax.sharding import BATCH_AXIS, check_batch, data_mesh, is_main_process, replicate
 
 
@@ -102,7 +103,7 @@ def _update(state: TrainState, cache: DeviceCache, context: BodyContext, model: 
     steps = 1 if stage == 1 else train.rollout
     counts = PointCounts(*(train.stage1_points if stage == 1 else train.stage2_points),
                          sigma=train.perturbation_sigma, margin=train.box_margin)
-    optimizer = make_optimizer(train)
+    optimizer = make_optimizer(train, stage)
     key, sample_key = jax.random.split(jax.random.wrap_key_data(state.key))
     # One window draws from the step's key itself, as the paper's single-window step always has.
     window_keys = sample_key[None] if train.batch == 1 else jax.random.split(sample_key, train.batch)
@@ -121,13 +122,16 @@ def _update(state: TrainState, cache: DeviceCache, context: BodyContext, model: 
     finite = jnp.isfinite(loss) & jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
     )
-    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    previous = state.opt_state
+    if stage == 2:
+        previous = fresh_at_stage_2(optimizer, previous, state.params, state.step, train)
+    updates, opt_state = optimizer.update(grads, previous, state.params)
     params = optax.apply_updates(state.params, updates)
     # A non-finite step leaves parameters and optimiser state as they were.
     keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
     new_state = TrainState(
         params=keep(params, state.params),
-        opt_state=keep(opt_state, state.opt_state),
+        opt_state=keep(opt_state, previous),
         step=state.step + 1,
         key=jax.random.key_data(key),
         nonfinite=state.nonfinite + (~finite).astype(jnp.int32),

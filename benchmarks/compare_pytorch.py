@@ -127,12 +127,12 @@ class Decoder(nn.Module):
         self.pooled = weight_norm(nn.Linear(hidden, hidden))
         self.out = nn.Linear(hidden, 1)
         self.act = nn.Softplus(beta=100, threshold=20)
-        self.frequencies = torch.pi * 2.0 ** torch.arange(4)
+        self.frequencies = 2.0 ** torch.arange(4)
 
     def forward(self, features, distance, cosine):
         geometry = torch.stack([cosine, distance], dim=-1)
-        angles = geometry[..., None] * self.frequencies
-        encoded = torch.cat([geometry, torch.sin(angles).flatten(-2), torch.cos(angles).flatten(-2)], dim=-1)
+        angles = self.frequencies[:, None] * geometry[..., None, :]
+        encoded = torch.cat([geometry, torch.stack([torch.sin(angles), torch.cos(angles)], dim=-2).flatten(-3)], dim=-1)
         x = self.act(self.second(self.act(self.first(torch.cat([encoded, features], dim=-1)))))
         weights = torch.softmax(self.logit(x)[..., 0], dim=-1)
         pooled = torch.einsum("pk,pkc->pc", weights, x)

@@ -62,8 +62,8 @@ def main():
                 result = rollouts(avatar, inputs, config.evaluation.warm_bracket)
                 predicted = result.heights if model.uses_heights else encoded_frames(avatar, result.frames)
                 truth = jnp.asarray(np.stack([heights[f : f + args.horizon] for f in firsts]))
-                errors.append(np.asarray(height_errors(predicted, truth, model.h_min)) * 1000)
-                body.append(np.asarray(height_errors(jnp.zeros_like(truth), truth, model.h_min)) * 1000)
+                errors.append(np.asarray(height_errors(predicted, truth, model.h_min, model.h_max)) * 1000)
+                body.append(np.asarray(height_errors(jnp.zeros_like(truth), truth, model.h_min, model.h_max)) * 1000)
             entry = {
                 "height_error_mm": {str(k + 1): round(float(v), 3) for k, v in enumerate(np.mean(errors, axis=0))},
                 "body_mm": {str(k + 1): round(float(v), 3) for k, v in enumerate(np.mean(body, axis=0))},

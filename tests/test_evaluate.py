@@ -150,10 +150,12 @@ def test_warm_bracketed_encoding_equals_the_full_bracket_on_the_body_prior(small
     assert bool(jnp.all((crossing(-2e-5) < 0) & (crossing(2e-5) >= 0)))
 
 
-def test_height_errors():
-    truth = jnp.array([[[0.01, -0.02, 0.0]]])
-    predicted = jnp.array([[[0.012, 0.05, 0.003]]])
-    np.testing.assert_allclose(height_errors(predicted, truth, -0.02), [0.0025])
+def test_height_errors_skip_lines_without_a_crossing():
+    """The line at h_min and the one inside throughout (in the last sample interval) are no
+    surface to compare with."""
+    truth = jnp.array([[[0.01, -0.02, 0.0, 0.08, 0.06]]])
+    predicted = jnp.array([[[0.012, 0.05, 0.003, 0.0, 0.0]]])
+    np.testing.assert_allclose(height_errors(predicted, truth, -0.02, 0.08), [0.0025])
 
 
 def _records(sequence, start, distances, volumes):

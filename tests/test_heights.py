@@ -56,7 +56,10 @@ def test_sphere_exact(r):
     np.testing.assert_allclose(np.asarray(h), R - r, rtol=0, atol=1e-6)
 
 
-def test_no_crossing_is_h_min():
+def test_no_crossing_is_h_min_and_inside_throughout_is_near_h_max():
+    """Lines that never leave the surface from inside: h_min where they start outside; lines
+    inside at every sample land in the last sample interval (the original implementation's
+    interpolation of its last two samples, weighted by the other end's |f|)."""
     sdf = sphere_sdf(R)
     d = _directions(30, seed=1)
     tangent = _unit(np.cross(d, _directions(30, seed=2)))
@@ -71,7 +74,14 @@ def test_no_crossing_is_h_min():
     h, found = _heights_jit(sdf, jnp.asarray(v, jnp.float32), jnp.asarray(n, jnp.float32),
                             return_mask=True)
     assert not bool(found.any())
-    np.testing.assert_array_equal(np.asarray(h), np.float32(H_MIN))
+    h = np.asarray(h)
+    np.testing.assert_array_equal(h[:60], np.float32(H_MIN))
+    # Along the radius the sphere's SDF is 0.1 + h - R; the last samples are at 0.055 and 0.08.
+    samples = np.linspace(H_MIN, H_MAX, 5)[-2:]
+    f = np.abs(0.1 + samples - R)
+    expected = samples[0] + f[0] / f.sum() * (samples[1] - samples[0])
+    np.testing.assert_allclose(h[60:], expected, rtol=0, atol=1e-6)
+    assert np.all((h[60:] > samples[0]) & (h[60:] < samples[1]))
 
 
 # ------------------------------------------------------------------------- warm bracket

@@ -212,14 +212,15 @@ def test_softplus_and_slope_equal_softplus_and_its_derivative():
 
 
 def test_fourier_encoding_values():
+    """The original implementation's channel order: raw (cos, distance), then per frequency
+    1, 2, 4, 8 the sines of both and then the cosines of both."""
     x = jnp.array([[0.3, -0.7], [1.0, 0.05]])
     encoded = np.asarray(fourier_encode(x))
     assert encoded.shape == (2, 18)
     for row, (a, b) in zip(encoded, np.asarray(x, np.float64)):
         expected = [a, b]
-        for value in (a, b):
-            angles = np.pi * np.array([1.0, 2.0, 4.0, 8.0]) * value
-            expected += [*np.sin(angles), *np.cos(angles)]
+        for frequency in (1.0, 2.0, 4.0, 8.0):
+            expected += [np.sin(frequency * a), np.sin(frequency * b), np.cos(frequency * a), np.cos(frequency * b)]
         np.testing.assert_allclose(row, expected, atol=1e-5)
 
 

@@ -174,21 +174,21 @@ def box(extents, centre, flip=False):
     return mesh.vertices, mesh.faces[:, ::-1] if flip else mesh.faces
 
 
-def test_ray_heights_take_the_first_exit_within_range():
+def test_ray_heights_take_the_first_exit_within_range_and_h_max_inside_throughout():
     big_v, big_f = box([1.0, 1.0, 1.0], [0.0, 0.0, 0.0])
     small_v, small_f = box([0.1, 0.1, 0.02], [0.0, 0.0, 0.61])
     vertices = np.concatenate([big_v, small_v])
     faces = np.concatenate([big_f, small_f + len(big_v)])
     points = np.array([
         [0.01, 0.02, 0.47],  # inside, leaves the top at 0.5: h = 0.03
-        [0.01, 0.02, 0.30],  # inside, the top is out of reach: h_min
+        [0.01, 0.02, 0.30],  # inside, the top is out of reach: inside throughout, h_max
         [0.01, 0.02, 0.58],  # outside: enters the small box at 0.60 (ignored), leaves at 0.62
         [0.30, 0.20, 0.45],  # leaves the top at 0.5 before reaching anything else: h = 0.05
         [0.01, 0.02, 0.99],  # outside everything: h_min
     ])  # fmt: skip
     normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
     heights = prepare.ray_heights(vertices, faces, points, normals, H_MIN, H_MAX)
-    np.testing.assert_allclose(heights, [0.03, H_MIN, 0.04, 0.05, H_MIN], atol=1e-6)
+    np.testing.assert_allclose(heights, [0.03, H_MAX, 0.04, 0.05, H_MIN], atol=1e-6)
     # Inward-wound faces are entered, never left, where the outward ones were left.
     flipped = prepare.ray_heights(vertices, faces[:, ::-1], points, normals, H_MIN, H_MAX)
     np.testing.assert_allclose(flipped, [H_MIN, H_MIN, 0.02, H_MIN, H_MIN], atol=1e-6)

@@ -248,35 +248,35 @@ def test_a_checkpoint_refuses_another_model(whole_run, data):
         np.testing.assert_array_equal(got, want)
 
 
-def test_the_learning_rate_drops_at_the_stage_switch(data):
-    """Adam's first update moves each parameter by the learning rate (its sign, scaled); with a
-    constant gradient every update does. So the schedule is read off the update sizes: the
-    stage 1 rate for the first stage1_steps updates, the fine-tuning rate after."""
+def test_stage_2_starts_a_fresh_adam_at_its_own_rate(data):
+    """Adam's first update from a fresh state moves each parameter by the learning rate (its
+    sign, scaled); with a constant gradient every update does. So the rates are read off the
+    update sizes, and the fresh start of stage 2 off the optimiser's step count."""
     config = with_train(TINY, learning_rate=1e-3, finetune_learning_rate=1e-6)
-    optimizer = make_optimizer(config.train)
     params = {"w": jnp.ones(3)}
     gradient = {"w": jnp.array([0.5, -2.0, 1e-3])}
-    state = optimizer.init(params)
-    sizes = []
-    for _ in range(config.train.stage1_steps + 2):
-        updates, state = optimizer.update(gradient, state, params)
-        sizes.append(np.abs(np.asarray(updates["w"])))
-    np.testing.assert_allclose(sizes, [[1e-3] * 3] * 3 + [[1e-6] * 3] * 2, rtol=1e-4)
+    for stage, rate in ((1, 1e-3), (2, 1e-6)):
+        optimizer = make_optimizer(config.train, stage)
+        updates, _ = optimizer.update(gradient, optimizer.init(params), params)
+        np.testing.assert_allclose(np.abs(np.asarray(updates["w"])), [rate] * 3, rtol=1e-4)
 
-    # And the training step uses that optimiser: TINY's rates are 1e-4 then 1e-5.
-    rate = TINY.train.learning_rate
+    # The training step: TINY's rates are 1e-4 then 1e-5, and stage 2's first update is a
+    # fresh Adam's (exactly the fine-tuning rate on the parameter that moves most).
     state, stages, context = committed(init_state(TINY, data.context), data.stages, data.context)
-    changes = []
-    for step in range(TINY.train.stage1_steps + 1):
+    changes, counts = [], []
+    for step in range(TINY.train.stage1_steps + 2):
         stage = 1 if step < TINY.train.stage1_steps else 2
         before = jax.tree_util.tree_map(np.asarray, state.params)  # the step donates its input
         state, _ = train_step(TINY, stage)(state, stages[stage], context)
         after = zip(jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(before))
         changes.append(max(float(np.abs(np.asarray(a) - b).max()) for a, b in after))
-    np.testing.assert_allclose(changes[0], rate, rtol=1e-3)
-    assert all(c < 3.0 * rate for c in changes[1:3])
-    # Adam's step after the switch is at most a few times the fine-tuning rate.
-    assert changes[3] < 0.4 * rate, changes
+        counts.append(int(state.opt_state[0].count))
+    stage1 = TINY.train.stage1_steps
+    assert counts == list(range(1, stage1 + 1)) + [1, 2]
+    np.testing.assert_allclose(changes[0], TINY.train.learning_rate, rtol=1e-3)
+    assert all(c < 3.0 * TINY.train.learning_rate for c in changes[1:stage1])
+    # float32 parameters near 1 resolve a change of 1e-5 to about 1e-7.
+    np.testing.assert_allclose(changes[stage1], TINY.train.finetune_learning_rate, rtol=0.02)
 
 
 def test_refuses_another_configuration(tmp_path, tiny_cache, data):

@@ -12,7 +12,7 @@ For every frame of every sequence of a subject (`formats.load_sequences`):
    every body vertex (detached fragments); this "simplified scan" is what evaluation uses;
 3. the ground-truth signed height of body vertex i is where the ray v_i + h n_i, h in
    [h_min, h_max], first leaves the simplified scan (inside-to-outside, the crossing the
-   model's own height encoder finds), h_min when it never does;
+   model's own height encoder finds), h_max when it is inside throughout, h_min otherwise;
 4. `points` surface points are drawn area-weighted on the simplified scan, with face normals.
 
 The cache layout is `data.cache`'s (its module docstring); `data.cache.Cache` reads it.
@@ -211,8 +211,10 @@ def ray_heights(vertices, faces, body_vertices, body_normals, h_min, h_max) -> n
     vertices (V,3), faces (F,3) an outward-oriented surface; body_vertices, body_normals (N,3)
     with unit normals. The ray from v_i + h_min n_i along n_i is followed for h_max - h_min;
     the height is h_min plus the distance to its first hit on a face it leaves through
-    (dot(n_i, face normal) > 0, where the signed distance goes from negative to positive), and
-    h_min when there is no such hit.
+    (dot(n_i, face normal) > 0, where the signed distance goes from negative to positive).
+    Without such a hit it is h_max where the line is inside throughout (its first hit, further
+    on, is a leaving one: `heights.signed_heights` puts such lines near h_max too) and h_min
+    otherwise.
     """
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
     directions = np.asarray(body_normals, np.float64)
@@ -222,10 +224,17 @@ def ray_heights(vertices, faces, body_vertices, body_normals, h_min, h_max) -> n
     )
     distance = np.einsum("ka,ka->k", locations - origins[index_ray], directions[index_ray])
     leaving = np.einsum("ka,ka->k", mesh.face_normals[index_tri], directions[index_ray]) > 0
-    valid = leaving & (distance >= 0) & (distance <= h_max - h_min)
+    ahead = distance >= 0
+    valid = leaving & ahead & (distance <= h_max - h_min)
     first = np.full(len(origins), np.inf)
     np.minimum.at(first, index_ray[valid], distance[valid])
-    heights = np.where(np.isfinite(first), h_min + first, h_min)
+    nearest = np.full(len(origins), np.inf)
+    np.minimum.at(nearest, index_ray[ahead], distance[ahead])
+    first_leaves = np.zeros(len(origins), bool)
+    at_nearest = ahead & (distance == nearest[index_ray])
+    first_leaves[index_ray[at_nearest & leaving]] = True
+    inside = ~np.isfinite(first) & first_leaves
+    heights = np.where(np.isfinite(first), h_min + first, np.where(inside, h_max, h_min))
     return np.clip(heights, h_min, h_max).astype(np.float32)
 
 

@@ -27,7 +27,7 @@ from autoavatar_jax.body.observers import extremity_mask, farthest_point_observe
 from autoavatar_jax.body.uv import UVLayout, UVRaster, from_uv, rasterize, to_uv
 from autoavatar_jax.model import features as F
 from autoavatar_jax.model.decoder import SDFDecoder, knn, neighbour_geometry
-from autoavatar_jax.model.heights import signed_heights
+from autoavatar_jax.model.heights import crossed, signed_heights
 from autoavatar_jax.model.unet import PoseCompressor, UNet
 
 # The second height (m) at which the body prior's bias is measured: typical soft tissue and
@@ -159,7 +159,7 @@ def prior_bias(context: BodyContext, config: ModelConfig):
         frame = posed_frame(context, pose, jnp.full((context.body.num_vertices, 1), offset, jnp.float32))
         sdf = functools.partial(frame_sdf, decode, frame, neighbours=config.neighbours)
         heights = encode_heights(sdf, frame.vertices, frame.normals, exact)
-        return jnp.where(heights > config.h_min, heights - offset, 0.0)
+        return jnp.where(crossed(heights, config.h_min, config.h_max), heights - offset, 0.0)
 
     return jnp.stack([measure(context, 0.0), measure(context, PRIOR_CALIBRATION_HEIGHT)])
 
@@ -218,8 +218,9 @@ class AutoAvatar(nn.Module):
             maps = jnp.concatenate(maps, axis=-1)
         features = from_uv(raster, self.unet(maps))
         if c.body_prior:
-            # h_min marks "no crossing found": no evidence of the surface, so the body it is.
-            latest = jnp.where(heights[-1] > c.h_min, heights[-1], 0.0) if c.uses_heights else 0.0
+            # A line without a crossing (at h_min, or inside throughout) is no evidence of the
+            # surface, so the body it is.
+            latest = jnp.where(crossed(heights[-1], c.h_min, c.h_max), heights[-1], 0.0) if c.uses_heights else 0.0
             at_zero, at_calibration = context.prior_bias
             offsets = latest - (at_zero + (at_calibration - at_zero) * latest / PRIOR_CALIBRATION_HEIGHT)
             features = jnp.concatenate([features, offsets[:, None]], axis=-1)

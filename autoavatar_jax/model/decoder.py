@@ -80,10 +80,12 @@ def knn(queries, observers, k: int):
 
 
 def fourier_encode(x):
-    """x (...,C) -> (...,C + 2 C F): the raw values and sin, cos of 2^f pi x for f < F = 4."""
-    frequencies = jnp.pi * 2.0 ** jnp.arange(NUM_FREQUENCIES)
-    angles = x[..., None] * frequencies
-    encoded = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+    """x (...,C) -> (...,C + 2 C F): the raw values, then for each frequency 2^f, f < F = 4
+    (no factor pi, as in the original implementation), the sines of all C values and then
+    their cosines."""
+    frequencies = 2.0 ** jnp.arange(NUM_FREQUENCIES, dtype=x.dtype)
+    angles = frequencies[:, None] * x[..., None, :]
+    encoded = jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-2)
     return jnp.concatenate([x, encoded.reshape(x.shape[:-1] + (-1,))], axis=-1)
 
 

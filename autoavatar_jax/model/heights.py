@@ -13,9 +13,13 @@ position of the zero crossing of the SDF along the line ``v_i + h n_i``, ``h in 
    * a line that starts outside, dips inside and comes out again (outside -> inside -> outside)
      still gets its inside -> outside crossing; the earlier outside -> inside crossing is not a
      surface seen from inside and is skipped;
-   * a line whose first sample is already outside and never dips below zero, or which never
-     reaches ``sdf >= 0``, has no crossing: its height is ``h_min`` (paper: "If no
-     zero-crossing is found inside this range, we set the signed height to h_min");
+   * a line whose first sample is already outside and has no later inside -> outside change
+     has no crossing: its height is ``h_min`` (paper: "If no zero-crossing is found inside
+     this range, we set the signed height to h_min");
+   * a line inside at every sample (in a fold, or under a surface more than ``h_max`` out)
+     gets what the original implementation gives it: its last two samples interpolated with
+     the weights ``|f|`` of the other end, which lands in the last sample interval, near
+     ``h_max`` (:func:`inside_line_heights`; not differentiated: there is no root);
    * as with any sampling, two crossings between neighbouring samples (a sliver thinner than
      the sample spacing, 2.5 cm for the paper's range and 5 samples) are not seen.
 
@@ -39,7 +43,8 @@ converts its function (``eqx.filter_closure_convert``), so arrays and tracers th
 closes over become differentiable inputs of the solve: no ``params`` argument is needed (this is
 checked in ``tests/test_heights.py`` against analytic and finite-difference gradients).
 Vertices without a crossing solve the dummy equation ``h - h_min = 0`` instead, so their height
-is exactly ``h_min`` with a zero, finite gradient.
+is exactly ``h_min`` (or, on lines inside throughout, the interpolation near ``h_max``) with a
+zero, finite gradient.
 """
 
 from __future__ import annotations
@@ -52,7 +57,8 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-__all__ = ["IllinoisRegulaFalsi", "bracket_first_crossing", "bracket_near_guess", "signed_heights"]
+__all__ = ["IllinoisRegulaFalsi", "bracket_first_crossing", "bracket_near_guess", "crossed", "inside_line_heights",
+           "signed_heights"]
 
 # points (P,3) -> SDF values (P,), negative inside.
 SdfFn = Callable[[jax.Array], jax.Array]
@@ -184,8 +190,9 @@ def bracket_first_crossing(
 
     Returns ``(found, lower, upper, f_lower, f_upper)``, each ``(N,)``: ``found`` tells whether
     some sample with ``sdf >= 0`` directly follows a sample with ``sdf < 0``; for the first such
-    pair ``lower``/``upper`` are its heights and ``f_*`` the SDF values there (meaningless where
-    ``found`` is False).
+    pair ``lower``/``upper`` are its heights and ``f_*`` the SDF values there. On a line inside
+    at every sample they are the last two samples (both ``f_*`` negative, which tells such
+    lines apart); on any other line without a crossing, meaningless.
     """
     if num_samples < 2:
         raise ValueError("num_samples must be at least 2")
@@ -199,7 +206,9 @@ def bracket_first_crossing(
     f = jax.lax.stop_gradient(f).astype(dtype)
     crossing = (f[:, :-1] < 0) & (f[:, 1:] >= 0)  # (N, S-1): crossing between k and k+1
     found = jnp.any(crossing, axis=1)
-    k = jnp.argmax(crossing, axis=1)  # first True (0 where none)
+    inside = jnp.all(f < 0, axis=1)
+    # The first crossing; the last sample pair on a line inside throughout, 0 on other lines.
+    k = jnp.where(found, jnp.argmax(crossing, axis=1), jnp.where(inside, num_samples - 2, 0))
     f_lower = jnp.take_along_axis(f, k[:, None], axis=1)[:, 0]
     f_upper = jnp.take_along_axis(f, k[:, None] + 1, axis=1)[:, 0]
     return found, hs[k], hs[k + 1], f_lower, f_upper
@@ -255,6 +264,25 @@ def bracket_near_guess(
     return state[1:]
 
 
+def crossed(heights, h_min: float = -0.02, h_max: float = 0.08, num_samples: int = 5):
+    """True (same shape as heights) where a height is a crossing of the surface, not one of
+    the values of lines without one: h_min, or the last sample interval where lines inside
+    throughout land. A crossing further out than h_max's last interval (over 5.5 cm for the
+    paper's range) is not a body's surface either."""
+    return (heights > h_min) & (heights < h_max - (h_max - h_min) / (num_samples - 1))
+
+
+def inside_line_heights(found, lower, upper, f_lower, f_upper):
+    """Heights (N,) of the lines that a bracket (each (N,), as `bracket_first_crossing`
+    returns it) marks inside throughout (not found, both ends negative), and a mask (N,) of
+    them: the ends interpolated with the weights |f| of the other end, as the original
+    implementation's linear interpolation does, so that a line stays within its last sample
+    interval. Not differentiated."""
+    inside = ~found & (f_lower < 0) & (f_upper < 0)
+    weight = jnp.abs(f_lower) / jnp.maximum(jnp.abs(f_lower) + jnp.abs(f_upper), jnp.finfo(lower.dtype).tiny)
+    return jax.lax.stop_gradient(lower + weight * (upper - lower)), inside
+
+
 def signed_heights(
     sdf_fn: SdfFn,
     vertices: jax.Array,
@@ -294,7 +322,8 @@ def signed_heights(
         Heights ``(N,)`` in ``[h_min, h_max]`` (and ``found`` if ``return_mask``).
 
     Differentiable (reverse and forward mode) with respect to ``vertices``, ``normals`` and
-    whatever ``sdf_fn`` closes over; vertices without a crossing get zero gradient. The
+    whatever ``sdf_fn`` closes over; vertices without a crossing (at ``h_min``, or inside
+    throughout, near ``h_max``) get zero gradient. The
     bracketing is piecewise constant and not differentiated. Works under ``jax.jit`` and
     ``jax.vmap`` (e.g. over frames). Call it inside ``jax.jit``: eagerly, every call builds a
     new root function and so recompiles the solve. At a tangential crossing (``df/dh = 0``)
@@ -317,6 +346,7 @@ def signed_heights(
         found, lower, upper, f_lower, f_upper = bracket_near_guess(
             sdf_fn, vertices, normals, jnp.asarray(guess, dtype), guess_half_width, h_min, h_max, num_samples
         )
+    inside_heights, inside = inside_line_heights(found, lower, upper, f_lower, f_upper)
     # Lines without a crossing solve h - h_min = 0 on [h_min - d, h_min + d].
     half = jnp.asarray(0.5 * (h_max - h_min), dtype)
     h_min_arr = jnp.asarray(h_min, dtype)
@@ -349,7 +379,7 @@ def signed_heights(
         return sol.value
 
     h = jax.vmap(solve_one)(y0, vertices, normals, found, lower, upper, f_lower, f_upper)
-    h = jnp.where(found, jnp.clip(h, h_min, h_max), h_min_arr)
+    h = jnp.where(found, jnp.clip(h, h_min, h_max), jnp.where(inside, inside_heights, h_min_arr))
     if return_mask:
         return h, found
     return h
