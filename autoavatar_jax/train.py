@@ -34,8 +34,7 @@ from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.model.autoavatar import METHODS, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, rollout
 from autoavatar_jax.model.losses import LossWeights, igr_loss
-from autoavatar_jax.runs import (MetricsLog, RunDir, TrainState, fresh_at_stage_2, init_state, make_optimizer,
-                                 run_record)
+from autoavatar_jax.runs import MetricsLog, RunDir, TrainState, fresh_at_stage_2, init_state, make_optimizer, run_record
 from autoavatar_jax.sharding import BATCH_AXIS, check_batch, data_mesh, is_main_process, replicate
 
 

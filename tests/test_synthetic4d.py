@@ -10,11 +10,11 @@ from scipy.spatial.transform import Rotation
 
 from autoavatar_jax import files
 from autoavatar_jax.body.io import load_body_model
-from autoavatar_jax.body.model import lbs
+from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
-from autoavatar_jax.data.softtissue import default_regions, deform, simulate
-from autoavatar_jax.data.synthetic4d import generate_subject
+from autoavatar_jax.data.softtissue import default_regions, deform, simulate, soft_vertices
+from autoavatar_jax.data.synthetic4d import ScanSettings, error_budget, fitted_poses, generate_subject
 
 from helpers import count_writes
 
@@ -73,9 +73,10 @@ def test_fitting_error_is_mosh_sized(subject):
     relative = (Rotation.from_rotvec(true[:, 3:].reshape(-1, 3)).inv()
                 * Rotation.from_rotvec(fitted[:, 3:].reshape(-1, 3)))
     angle = np.degrees(relative.magnitude())
-    assert 0.5 < np.sqrt(np.mean(angle**2)) < 3.0
+    # 0.3 degrees per bone in the world: about 0.4 degrees per joint angle.
+    assert 0.15 < np.sqrt(np.mean(angle**2)) < 1.0
     root_error = np.linalg.norm(true[:, :3] - fitted[:, :3], axis=1)
-    assert 0.0005 < np.sqrt(np.mean(root_error**2)) < 0.008
+    assert 0.0002 < np.sqrt(np.mean(root_error**2)) < 0.003
 
 
 def test_scans_are_noisy_holed_remeshes_with_outliers(subject, small_body):
@@ -92,8 +93,8 @@ def test_scans_are_noisy_holed_remeshes_with_outliers(subject, small_body):
         assert distance[fragments].min() > 0.1
         assert body.sum() != model.num_vertices  # another topology than the template
         _, on_surface, _ = trimesh.proximity.closest_point(surface, vertices[body])
-        assert 0.0005 < np.median(on_surface) < 0.002  # about 1 mm of noise
-        assert np.percentile(on_surface, 99.9) < 0.006
+        assert 0.0002 < np.median(on_surface) < 0.001  # 0.5 mm of noise per axis
+        assert np.percentile(on_surface, 99.9) < 0.004
         scan_body = trimesh.Trimesh(vertices, faces, process=False)
         assert not scan_body.is_watertight  # holes at the armpits, soles and crown
 
@@ -109,26 +110,63 @@ def test_registrations_are_the_exact_deformed_template(subject, small_body):
     np.testing.assert_allclose(stored, deform(model, truth["true_poses"], tissue["offsets"]), atol=1e-6)
 
 
-def test_dynamics_depend_on_history(small_body):
-    """The same final pose, reached by jumping or by standing still, gives different surfaces."""
+def test_dynamics_depend_on_history_and_move_along_the_normals(small_body):
+    """The same final pose, reached by jumping or by standing still, gives different surfaces;
+    only the dynamic part differs (a pose-only model cannot predict it), and it moves the
+    surface along its normals, where heights and scan distances see it."""
     model, _ = small_body
     jumping = motion("jumping_jacks", 60)
     holding = np.repeat(jumping[-1:], 60, axis=0)
-    surfaces = [deform(model, p[-1:], simulate(model, p)["offsets"][-1:])[0] for p in (jumping, holding)]
+    tissues = [simulate(model, p) for p in (jumping, holding)]
+    surfaces = [deform(model, p[-1:], t["offsets"][-1:])[0] for p, t in zip((jumping, holding), tissues)]
     assert np.linalg.norm(surfaces[0] - surfaces[1], axis=1).max() > 0.005
-    # ... and it is the dynamic part alone that differs: a pose-only model cannot predict it.
-    static = [simulate(model, p)["offsets"][-1] - simulate(model, p)["dynamic"][-1] for p in (jumping, holding)]
-    np.testing.assert_allclose(static[0], static[1], atol=1e-7)
+    np.testing.assert_allclose(tissues[0]["static"][-1], tissues[1]["static"][-1], atol=1e-7)
+    assert np.abs(tissues[1]["dynamic"][-1]).max() < 1e-6
+
+    rest_normals = np.asarray(vertex_normals(model.v_template, model.faces))
+    static_offsets = tissues[0]["offsets"][-1:] - tissues[0]["dynamic"][-1:, :, None] * rest_normals
+    static_only = deform(model, jumping[-1:], static_offsets)[0]
+    displacement = surfaces[0] - static_only
+    normals = np.asarray(vertex_normals(jnp.asarray(static_only), model.faces))
+    along = np.abs(np.einsum("na,na->n", displacement, normals))
+    assert along.sum() > 0.95 * np.linalg.norm(displacement, axis=1).sum()
 
 
 def test_soft_tissue_amplitudes_and_parameters(synthetic):
+    """Centimetre-scale jiggle at the peaks of jumps, on a seventh of the vertices (a quarter of
+    the surface: the head and hands are densely meshed)."""
     model, _ = synthetic
     for region in default_regions():
         assert 2.0 <= region.frequency <= 6.0 and 0.1 <= region.damping <= 0.4
     for name in ("jumping_jacks", "light_hopping_loose", "one_leg_jump"):
-        dynamic = simulate(model, motion(name))["dynamic"]
-        peak = np.linalg.norm(dynamic, axis=-1).max()
-        assert 0.005 <= peak <= 0.025, (name, peak)
+        tissue = simulate(model, motion(name))
+        peak = np.abs(tissue["dynamic"]).max()
+        assert 0.015 <= peak <= 0.035, (name, peak)
+        assert np.abs(tissue["static"]).max() < 0.5 * peak
+    assert 0.1 < soft_vertices(model).mean() < 0.3
+
+
+def test_the_tissue_not_the_fit_dominates_the_soft_regions(synthetic):
+    """The error budget of a jump on the built-in body: along the fitted body's normals, in
+    the soft regions, the dynamic tissue is several times the pose-fit error; and the three
+    parts add up to the registration's departure from the fitted body."""
+    model, _ = synthetic
+    poses = motion("jumping_jacks", 120)
+    tissue = simulate(model, poses)
+    fitted = fitted_poses(np.random.default_rng(0), poses, ScanSettings())
+    truth = {"true_poses": poses, "fitted_poses": fitted, "static_tissue": tissue["static"],
+             "dynamic_tissue": tissue["dynamic"]}
+    budget = error_budget(model, truth)
+    soft = soft_vertices(model)
+    fit, dynamic = (np.abs(budget[part][:, soft]).mean() for part in ("fit", "dynamic"))
+    assert dynamic > 3.0 * fit and 0.0002 < fit < 0.0015, (dynamic, fit)
+
+    registration = deform(model, poses[::30], tissue["offsets"][::30])
+    body = deform(model, fitted[::30], np.zeros_like(tissue["offsets"][::30]))
+    normals = np.stack([np.asarray(vertex_normals(jnp.asarray(v), model.faces)) for v in body])
+    total = np.einsum("tna,tna->tn", registration - body, normals)
+    parts = sum(budget[part][::30] for part in ("fit", "static", "dynamic"))
+    np.testing.assert_allclose(parts, total, atol=2e-6)
 
 
 def test_deterministic_and_resumable(tmp_path, small_body, subject, monkeypatch):

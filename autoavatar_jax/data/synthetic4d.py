@@ -3,9 +3,11 @@
 python -m autoavatar_jax.data.synthetic4d --out DIR [--seed S] [--frames N] [--sequences a,b]
 
 Subject 90001 (male) performs DFaust's 14 motions with oscillator-driven soft tissue
-(`softtissue`). Its scans are the deformed surface re-meshed to another topology, with 1 mm
-noise, holes at the armpits, soles and crown, and small detached fragments off the body; its
-AMASS poses carry a MoSh-like fitting error. Written under DIR:
+(`softtissue`: bulges along the surface normal of up to a few centimetres in jumps). Its scans
+are the deformed surface re-meshed to another topology, with a 4D scanner's 0.5 mm noise, holes
+at the armpits, soles and crown, and small detached fragments off the body; its AMASS poses
+carry a MoSh-like fitting error, smaller than the tissue's motion where the tissue is soft.
+Written under DIR:
 
   DFaust_67/90001/90001_<sequence>_poses.npz, DFaust_67/90001/shape.npz   (AMASS, z-up)
   scans/90001/<sequence>/<sequence>.<frame:06d>.ply                      (y-up)
@@ -27,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import scipy.ndimage
 import trimesh
@@ -35,7 +39,7 @@ from tqdm import tqdm
 
 from autoavatar_jax import files
 from autoavatar_jax.body.io import save_body_model
-from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel
+from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel, vertex_normals
 from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from autoavatar_jax.body.synthetic import BUILT_IN_SIZES, synthetic_body
 from autoavatar_jax.body.uv import UVLayout, save_obj_uv
@@ -54,11 +58,11 @@ class ScanSettings:
     """How scans depart from the true surface."""
 
     vertices: int = 12000
-    noise_m: float = 0.001
+    noise_m: float = 0.0005
     fragments: tuple = (1, 3)
     fragment_distance_m: tuple = (0.15, 0.35)
-    joint_error_deg: float = 1.0
-    root_error_m: float = 0.003
+    joint_error_deg: float = 0.3
+    root_error_m: float = 0.001
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,11 +161,6 @@ def fitted_poses(rng, poses, settings: ScanSettings, parents=SMPL_PARENTS) -> np
     return fitted.astype(np.float32)
 
 
-def _write_npz_atomic(path: Path, **arrays) -> None:
-    with files.atomic_path(path) as temporary, open(temporary, "wb") as f:
-        np.savez(f, **arrays)
-
-
 def _sequence_stream(seed: int, name: str) -> np.random.Generator:
     index = list(DEFAULT_LENGTHS).index(name)
     return np.random.default_rng([seed, index])
@@ -182,9 +181,15 @@ def generate_sequence(
     formats.write_amass_npz(formats.amass_path(out, SUBJECT, name), poses156, trans, np.zeros(16), GENDER, FPS)
 
     template_faces = np.asarray(model.faces)
+    noise_normal = []
     for frame, surface in enumerate(surfaces):
         scan = topology.place(template_faces, surface)
-        scan = scan + rng.normal(scale=settings.noise_m, size=scan.shape)
+        noise = rng.normal(scale=settings.noise_m, size=scan.shape)
+        corners = surface[template_faces[topology.face_index]]
+        face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        face_normals /= np.maximum(np.linalg.norm(face_normals, axis=1, keepdims=True), 1e-12)
+        noise_normal.append(np.mean(np.abs(np.einsum("sa,sa->s", noise, face_normals))))
+        scan = scan + noise
         blob_v, blob_f = _fragments(rng, surface, cKDTree(surface), settings)
         vertices = np.concatenate([scan, blob_v])
         faces = np.concatenate([topology.faces, blob_f + len(scan)])
@@ -192,24 +197,54 @@ def generate_sequence(
         if progress is not None:
             progress.update(1)
 
-    dynamic = np.linalg.norm(tissue["dynamic"], axis=-1)
+    dynamic = np.abs(tissue["dynamic"])
     moving = dynamic.max(axis=0) > 0.002
     stats = {
         "frames": len(true_poses),
         "dynamic_peak_mm": float(1000 * dynamic.max()),
         "dynamic_rms_mm": float(1000 * np.sqrt(np.mean(dynamic[:, moving] ** 2))) if moving.any() else 0.0,
         "offset_peak_mm": float(1000 * np.linalg.norm(tissue["offsets"], axis=-1).max()),
+        "noise_normal_mm": float(1000 * np.mean(noise_normal)),
     }
-    _write_npz_atomic(
+    files.write_npz(
         out / "truth" / SUBJECT / f"{name}.npz",
-        true_poses=true_poses,
-        fitted_poses=fitted,
-        region_displacement=tissue["region_displacement"],
-        region_names=np.array([r.name for r in default_regions()]),
-        registration=surfaces.astype(np.float32),
-        stats=np.array(json.dumps(stats)),
+        dict(
+            true_poses=true_poses,
+            fitted_poses=fitted,
+            region_displacement=tissue["region_displacement"],
+            region_names=np.array([r.name for r in default_regions()]),
+            static_tissue=tissue["static"],
+            dynamic_tissue=tissue["dynamic"],
+            registration=surfaces.astype(np.float32),
+            stats=np.array(json.dumps(stats)),
+        ),
+        compressed=True,
     )
     return stats
+
+
+_posed_normals = jax.jit(jax.vmap(vertex_normals, in_axes=(0, None)))
+
+
+def error_budget(model: BodyModel, truth) -> dict:
+    """Where a sequence's scans depart from its fitted body, along the fitted body's normals:
+    truth, a sequence's truth arrays (out/truth/90001/<sequence>.npz). Returns 'fit', 'static',
+    'dynamic' (T,N) signed normal components (m) of the pose-fit error (the true pose's body
+    less the fitted one), the static tissue and the dynamic tissue, each posed by the true
+    pose; the scan noise is per scan vertex, in the sequence's stats ('noise_normal_mm')."""
+    true_poses, fitted = np.asarray(truth["true_poses"]), np.asarray(truth["fitted_poses"])
+    rest_normals = np.asarray(vertex_normals(model.v_template, model.faces))
+    static = np.asarray(truth["static_tissue"])[..., None] * rest_normals
+    dynamic = np.asarray(truth["dynamic_tissue"])[..., None] * rest_normals
+    zero = np.zeros_like(static)
+    fitted_body = deform(model, fitted, zero)
+    true_body = deform(model, true_poses, zero)
+    with_static = deform(model, true_poses, static)
+    with_tissue = deform(model, true_poses, static + dynamic)
+    normals = np.asarray(_posed_normals(jnp.asarray(fitted_body), model.faces))
+    along = lambda a, b: np.einsum("tna,tna->tn", a - b, normals)  # noqa: E731
+    return {"fit": along(true_body, fitted_body), "static": along(with_static, true_body),
+            "dynamic": along(with_tissue, with_static)}
 
 
 def generate_subject(
