@@ -210,6 +210,30 @@ def test_body_prior_starts_at_the_body(context16, small_body, prior_model):
     assert 0.7 < (medians[2] - medians[0]) / 0.02 < 1.3
 
 
+def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_body, prior_model):
+    """With the prior both the UNet's output convolution and the decoder's last layer start at
+    zero; the learned height residual still gives the UNet a non-zero gradient at step 0, on
+    its output convolution (its inner layers follow from the first update on)."""
+    model, _ = small_body
+    config, _, params = prior_model
+    heights = jnp.full((config.history, model.num_vertices), 0.004)
+    poses = jnp.zeros((config.pose_frames, 75))
+    normals = vertex_normals(model.v_template, model.faces)
+    points = (model.v_template + 0.006 * normals)[::7]
+
+    def loss(params):
+        avatar = Avatar(params, context16, config)
+        return jnp.mean(avatar.sdf(avatar.frame(heights, poses), points) ** 2)
+
+    gradient = jax.jit(jax.grad(loss))(params)["params"]
+    unet = jax.tree_util.tree_leaves(gradient["unet"])
+    assert sum(float(jnp.sum(g**2)) for g in unet) > 0.0
+    # The decoder's path is second order at step 0: only its last layer moves.
+    decoder = {layer: sum(float(jnp.sum(g**2)) for g in jax.tree_util.tree_leaves(leaves))
+               for layer, leaves in gradient["decoder"].items()}
+    assert decoder["Dense_4"] > 0.0 and decoder["Dense_0"] == 0.0
+
+
 def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     """Untrained, 'ours' with the prior predicts the last frame's surface and the baselines the
     body: re-encoding their SDFs gives back the latest heights (0 where none was found, the

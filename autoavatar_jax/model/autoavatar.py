@@ -33,6 +33,8 @@ from autoavatar_jax.model.unet import PoseCompressor, UNet
 # The second height (m) at which the body prior's bias is measured: typical soft tissue and
 # clothing offsets lie between it and 0, where the linear interpolation leaves 0.1 mm on average.
 PRIOR_CALIBRATION_HEIGHT = 0.01
+# The body prior's learned height residual spans +- this (m): soft tissue's few centimetres.
+PRIOR_RESIDUAL_SCALE = 0.03
 
 METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
 PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN"}
@@ -46,12 +48,16 @@ class ModelConfig:
 
     body_prior adds a prior signed distance to the decoder's output, so the network starts from
     it and learns the residual: the posed body's own signed distance (the neighbours'
-    tangent-plane distances, blended over prior_width metres), for 'ours' offset by the latest
-    height of the history, so the untrained autoregressive model already holds the last
-    surface. Blended tangent planes sit outside a convex surface, so the offsets are
-    calibrated by the prior's own rest-pose heights (`BodyContext.prior_bias`): re-encoding
-    the untrained prediction gives back the heights it was offset by. An addition to the
-    paper that makes short CPU runs converge; off reproduces the paper's decoder exactly."""
+    tangent-plane distances, blended over prior_width metres) moved out along the normals by
+    a per-vertex height offset: for 'ours' the latest height of the history, so the untrained
+    autoregressive model already holds the last surface, plus a learned residual of up to
+    PRIOR_RESIDUAL_SCALE read from one more UNet output channel. The UNet's output convolution
+    starts at zero (the paper's), the decoder's last layer too (the residual on the prior), so
+    the untrained model is the prior exactly; through the offset, the UNet's gradient is first
+    order from the first step. Blended tangent planes sit outside a convex surface, so the
+    offsets are calibrated by the prior's own rest-pose heights (`BodyContext.prior_bias`):
+    re-encoding the untrained prediction gives back the heights it was offset by. An addition
+    to the paper that makes short CPU runs converge; off reproduces the paper's model exactly."""
 
     method: str = "ours"
     uv_resolution: int = 256
@@ -189,14 +195,14 @@ class AutoAvatar(nn.Module):
             self.pose_compressor = PoseCompressor(92, c.compressed_channels)
             if c.method != "pose":
                 self.derivative_compressor = PoseCompressor(98, c.compressed_channels)
-        self.unet = UNet(c.unet_channels, c.feature_channels)
+        self.unet = UNet(c.unet_channels, c.feature_channels + int(c.body_prior))
         self.decoder = SDFDecoder(hidden=c.decoder_hidden, feature_channels=c.feature_channels,
                                   zero_output=c.body_prior)
 
     def encode(self, context: BodyContext, heights, poses):
         """Per-vertex dynamic features Z (N,C) of the next frame; (N,C+1) with body_prior, the
-        prior's height offsets appended as the last channel: the latest heights for 'ours',
-        zero for the baselines, less the prior's bias.
+        prior's height offsets as the last channel: the latest heights for 'ours' (zero for
+        the baselines) plus the UNet's learned residual, less the prior's bias.
 
         heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
         poses (config.pose_frames,75), the last one being the frame to predict.
@@ -221,9 +227,10 @@ class AutoAvatar(nn.Module):
             # A line without a crossing (at h_min, or inside throughout) is no evidence of the
             # surface, so the body it is.
             latest = jnp.where(crossed(heights[-1], c.h_min, c.h_max), heights[-1], 0.0) if c.uses_heights else 0.0
+            height = latest + PRIOR_RESIDUAL_SCALE * features[:, -1]
             at_zero, at_calibration = context.prior_bias
-            offsets = latest - (at_zero + (at_calibration - at_zero) * latest / PRIOR_CALIBRATION_HEIGHT)
-            features = jnp.concatenate([features, offsets[:, None]], axis=-1)
+            offsets = height - (at_zero + (at_calibration - at_zero) * height / PRIOR_CALIBRATION_HEIGHT)
+            features = jnp.concatenate([features[:, :-1], offsets[:, None]], axis=-1)
         return features
 
     def decode(self, neighbour_features, distance, cosine):
