@@ -178,7 +178,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # Sized for a 2-core CPU: minutes per method. The body prior (an addition to the paper)
     # makes such short runs start from the body and the last surface.
     "quick": {
-        "data": dict(points=4096, frames=120),
+        "data": dict(points=4096, frames=180),
         "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True),
         "train": dict(stage1_steps=300, stage2_steps=30, stage1_points=(1024, 1024, 256),
                       stage2_points=(512, 512, 256), checkpoint_every=100, log_every=10),

@@ -7,7 +7,8 @@ A cheap stand-in for the mesh metrics while a model is being sized: each run rol
 every 20th frame of the interpolation and extrapolation splits (the paper's protocol), and
 every step's predicted surface is encoded as signed heights and compared with the cached
 ground-truth heights (mean absolute difference over the vertices where the scan has a
-crossing, mm). "body" is the same error for the fitted body itself (all heights zero).
+crossing, mm). "body" is the same error for the fitted body itself (all heights zero), "hold"
+for the heights of the frame before each start held (0 where they have no crossing).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import numpy as np
 
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import height_errors, reads_before, rollout_inputs, rollouts, start_frames
+from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.runs import load_run
 
 
@@ -52,7 +54,7 @@ def main():
         model = avatar.config
         for split in ("interpolation", "extrapolation"):
             started = time.perf_counter()
-            errors, body = [], []
+            errors, body, hold = [], [], []
             for name, start, stop in cache.split(split):
                 arrays = cache.arrays(name)
                 poses, heights = np.asarray(arrays["poses"]), np.asarray(arrays["heights"])
@@ -64,9 +66,14 @@ def main():
                 truth = jnp.asarray(np.stack([heights[f : f + args.horizon] for f in firsts]))
                 errors.append(np.asarray(height_errors(predicted, truth, model.h_min, model.h_max)) * 1000)
                 body.append(np.asarray(height_errors(jnp.zeros_like(truth), truth, model.h_min, model.h_max)) * 1000)
+                held = heights[firsts - 1]
+                held = np.where(crossed(held, model.h_min, model.h_max), held, 0.0)
+                held = jnp.asarray(np.broadcast_to(held[:, None], truth.shape))
+                hold.append(np.asarray(height_errors(held, truth, model.h_min, model.h_max)) * 1000)
             entry = {
                 "height_error_mm": {str(k + 1): round(float(v), 3) for k, v in enumerate(np.mean(errors, axis=0))},
                 "body_mm": {str(k + 1): round(float(v), 3) for k, v in enumerate(np.mean(body, axis=0))},
+                "hold_mm": {str(k + 1): round(float(v), 3) for k, v in enumerate(np.mean(hold, axis=0))},
                 "seconds": round(time.perf_counter() - started, 1),
             }
             report.setdefault(split, {})[model.method] = entry

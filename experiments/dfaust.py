@@ -10,6 +10,7 @@ DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped o
     data/, cache-<preset>/     the synthetic subject (if generated) and the preprocessing cache
     train/<method>/            training runs (python -m autoavatar_jax.train layout)
     eval/<method>.json         per-method scores; eval/<method>-meshes.npz meshes for renders
+    eval/body.json, hold.json  the untrained predictions' scores (the fitted body, the last surface held)
     results.json, results.md   both sets, both metrics, the paper's numbers labelled beside
     error_vs_rollout.png       errors against rollout length
     renders/                   predicted vs scan PNGs, a GIF of one extrapolation rollout per method
@@ -37,9 +38,16 @@ from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.prepare import prepare_cache
 from autoavatar_jax.data.synthetic4d import SUBJECT as SYNTHETIC_SUBJECT
 from autoavatar_jax.data.synthetic4d import generate_subject
-from autoavatar_jax.evaluate import ScanFractions, count_records, evaluate_sequence, summarise
+from autoavatar_jax.evaluate import (
+    UNTRAINED,
+    ScanFractions,
+    count_records,
+    evaluate_sequence,
+    evaluate_untrained,
+    summarise,
+)
 from autoavatar_jax.metrics import cube_offsets
-from autoavatar_jax.model.autoavatar import METHODS, PAPER_NAMES
+from autoavatar_jax.model.autoavatar import METHODS
 from autoavatar_jax.runs import RunDir, load_run
 from autoavatar_jax.sharding import data_mesh
 from autoavatar_jax.train import train
@@ -63,8 +71,8 @@ def parse_args(argv=None):
     parser.add_argument("--force", action="store_true",
                         help="start over in an --out made with another configuration")
     parser.add_argument("--frames", type=int, default=None,
-                        help="cap synthetic sequences at N frames (data.frames; quick 120, which keeps full "
-                             "30-step rollouts on every set)")
+                        help="cap synthetic sequences at N frames (data.frames; quick 180, which gives 6 "
+                             "interpolation and 7 extrapolation starts of full 30-step rollouts)")
     parser.add_argument("--stage1-steps", type=int, default=None, help="override the preset's stage 1 steps")
     parser.add_argument("--stage2-steps", type=int, default=None, help="override the preset's stage 2 steps")
     parser.add_argument("--steps", type=str, default=None,
@@ -230,27 +238,31 @@ def run(args) -> int:
     if skipped:
         warnings.warn(f"volume-change metric skipped: {skipped}", stacklevel=1)
     scan_fractions = None
-    for method in methods:
+    if registrations is not None:
+        offsets = cube_offsets(evaluation.seed, evaluation.cube_points, evaluation.cube_size)
+        scan_fractions = ScanFractions(cache, registrations, offsets)
+    for method in (*UNTRAINED, *methods):
         path = out / "eval" / f"{method}.json"
         if path.exists():
             print(f"[4/{NUM_STAGES}] evaluating {method}: done before, {path}")
             continue
         started = time.perf_counter()
-        print(f"[4/{NUM_STAGES}] evaluating {method}", flush=True)
-        if registrations is not None and scan_fractions is None:
-            offsets = cube_offsets(evaluation.seed, evaluation.cube_points, evaluation.cube_size)
-            scan_fractions = ScanFractions(cache, registrations, offsets)
-        _evaluate_method(cache, out, config.with_method(method), scan_fractions, show, args.devices)
+        print(f"[4/{NUM_STAGES}] evaluating {method}" + (" (untrained)" if method in UNTRAINED else ""), flush=True)
+        if method in UNTRAINED:
+            _evaluate_untrained(cache, out, config, method, scan_fractions, show)
+        else:
+            _evaluate_method(cache, out, config.with_method(method), scan_fractions, show, args.devices)
         timed(f"evaluation {method}", started)
 
     started = time.perf_counter()
     print(f"[5/{NUM_STAGES}] report", flush=True)
     results = {name: {} for name in report.SETS}
-    for method in methods:
+    rows = {**report.UNTRAINED_NAMES, **{m: report.row_name(m, config.model.body_prior) for m in methods}}
+    for method, row in rows.items():
         scores = json.loads((out / "eval" / f"{method}.json").read_text())
         for name in report.SETS:
-            results[name][PAPER_NAMES[method]] = scores[name]
-    _render(cache, out, methods, evaluation)
+            results[name][row] = scores[name]
+    _render(cache, out, methods, evaluation, config.model.body_prior)
     timed("report", started)
     report_settings = {"subject": subject, "preset": config.preset, "data_root": record["data_root"],
                        "evaluation": record["config"]["evaluation"], "config": record["config"], "methods": methods,
@@ -315,12 +327,29 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
     files.write_json(out / "eval" / f"{method}.json", scores)
 
 
+def _evaluate_untrained(cache: Cache, out: Path, config: ExperimentConfig, kind: str, scan_fractions,
+                        show: bool) -> None:
+    """Scores an untrained prediction (`evaluate.UNTRAINED`) on both sets, at the starts of
+    'ours'; writes eval/<kind>.json."""
+    evaluation, model = config.evaluation, config.with_method("ours").model
+    scores = {}
+    for split in report.SETS:
+        started = time.perf_counter()
+        with tqdm(total=count_records(cache, split, model, evaluation), desc=f"{kind} {split}", unit="surface",
+                  disable=not show) as bar:
+            records = [record for name, first, stop in cache.split(split)
+                       for record in evaluate_untrained(kind, cache, name, first, stop, evaluation, model,
+                                                        scan_fractions, progress=bar)]
+        scores[split] = {**summarise(records, evaluation), "seconds": round(time.perf_counter() - started, 1)}
+    files.write_json(out / "eval" / f"{kind}.json", scores)
+
+
 def _gif_sequence(cache: Cache) -> str:
     """The sequence whose first rollout is shown as a GIF: the first extrapolation one."""
     return cache.split("extrapolation")[0][0]
 
 
-def _render(cache: Cache, out: Path, methods, evaluation) -> None:
+def _render(cache: Cache, out: Path, methods, evaluation, body_prior: bool) -> None:
     """renders/<set>_<sequence>_frame<t>_step<s>.png for the first start's reported steps, and
     renders/rollout_<method>.gif."""
     body = cache.body()
@@ -340,7 +369,7 @@ def _render(cache: Cache, out: Path, methods, evaluation) -> None:
         if step not in shown_steps:
             continue
         t = start + step - 1
-        predictions = {PAPER_NAMES[m]: (meshes[m][key].vertices, meshes[m][key].faces)
+        predictions = {report.row_name(m, body_prior): (meshes[m][key].vertices, meshes[m][key].faces)
                        for m in methods if key in meshes[m]}
         report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{step:02d}.png", cache.scan(name, t),
                                  predictions, fitted(name, t), f"{name} frame {t}, rollout step {step}")

@@ -11,6 +11,7 @@ import numpy as np
 
 from autoavatar_jax import files
 from autoavatar_jax.metrics import closest_distances
+from autoavatar_jax.model.autoavatar import PAPER_NAMES
 from autoavatar_jax.render import (
     camera_for,
     error_colors,
@@ -23,7 +24,18 @@ from autoavatar_jax.render import (
 
 SETS = ("interpolation", "extrapolation")
 METRICS = ("scan_to_pred_mm", "volume_change_mse")
-TABLE_ORDER = ("Pose", "PoseTCN", "Pose+dPose", "Ours")
+UNTRAINED_NAMES = {"body": "Body (untrained)", "hold": "Hold (untrained)"}
+TABLE_ORDER = ("Body (untrained)", "Hold (untrained)", "Pose", "Pose (body prior)", "PoseTCN", "PoseTCN (body prior)",
+               "Pose+dPose", "Pose+dPose (body prior)", "Ours", "Ours (hold prior)")
+
+
+def row_name(method: str, body_prior: bool) -> str:
+    """A method's row in the tables: the paper's name, with the quick body prior (an addition
+    to the paper) named where it is on: the last surface held for 'ours', the body for the
+    baselines."""
+    if not body_prior:
+        return PAPER_NAMES[method]
+    return f"{PAPER_NAMES[method]} ({'hold' if method == 'ours' else 'body'} prior)"
 
 # Table 1 of the paper (DFaust, 50002 and 50004): mean scan-to-prediction distance (mm) and
 # volume-change MSE after 1..30 rollout steps.
@@ -88,8 +100,12 @@ def markdown_tables(results: dict, settings: dict) -> str:
                 lines.append(f"| {name} | {method} (paper, real DFaust) | "
                              + " | ".join(_cell(paper.get(s), metric) for s in steps) + " |")
         lines.append("")
-    lines += ["Rows marked 'paper' are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, "
-              "full training); they are there for scale, not as a like-for-like comparison.", ""]
+    lines += ["Rows marked 'untrained' need no training: the fitted body itself, and the last observed "
+              "surface held on it (the body moved along its normals by the heights of the frame before the "
+              "first prediction); a learned model has to beat both. A '(... prior)' row starts from that "
+              "prediction (the quick preset's body prior, an addition to the paper). Rows marked 'paper' "
+              "are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, full training); they "
+              "are there for scale, not as a like-for-like comparison.", ""]
     timings = settings.get("timings", {})
     if timings:
         lines += ["## Wall time per stage (s)", "", "| stage | seconds |", "|---|---|"]

@@ -17,7 +17,7 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     out = tiny_experiment
     results = json.loads((out / "results.json").read_text())
     for split, starts in (("interpolation", 1), ("extrapolation", 2)):
-        for method in ("Ours", "Pose"):
+        for method in ("Ours (hold prior)", "Pose (body prior)", "Body (untrained)", "Hold (untrained)"):
             scores = results[split][method]
             # 12 frames, a start every 4 with 3 before and 2 from it: interpolation [6, 12)
             # starts at 10 only, extrapolation [0, 12) at 4 and 8.
@@ -29,12 +29,13 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     assert results["settings"]["evaluation"]["steps"] == [1, 2]
     assert results["paper_table_1"]["extrapolation"]["Ours"]["scan_to_pred_mm"][0] == 1.150
     markdown = (out / "results.md").read_text()
-    assert "**Ours** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
+    assert "**Ours (hold prior)** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
+    assert "**Hold (untrained)** (this run)" in markdown and "Rows marked 'untrained'" in markdown
     assert (out / "error_vs_rollout.png").stat().st_size > 10_000
     assert sorted(p.name for p in (out / "renders").glob("*.gif")) == ["rollout_ours.gif", "rollout_pose.gif"]
     assert len(list((out / "renders").glob("*.png"))) >= 2
     timings = json.loads((out / "timings.json").read_text())
-    assert {"data", "preprocessing", "training ours", "evaluation pose", "report"} <= set(timings)
+    assert {"data", "preprocessing", "training ours", "evaluation pose", "evaluation hold", "report"} <= set(timings)
     # The meshes kept for the renders: each evaluation sequence's first start at both reported
     # steps, and every step of the GIF's (which here are the same two).
     meshes = report.load_meshes(out / "eval" / "ours-meshes.npz")
@@ -108,7 +109,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
     settings = config.evaluation
     assert settings.mesh_resolution == 32
-    scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours"]
+    scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours (hold prior)"]
     for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):
         body = pose_body(context.body, poses[frame : frame + 1])[0][0]
         grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
@@ -141,6 +142,30 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     keep = np.asarray(context.extremity) < 0.5
     volume = volume_change_mse(np.stack(scanned), np.stack(predicted), keep)
     np.testing.assert_allclose(scores["volume_change_mse"]["2"], volume, rtol=1e-5)
+
+
+def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
+    """Body and Hold at step 1 of the interpolation start (frame 10 of chicken_wings): the
+    fitted body of frame 10, and that body moved along its normals by the cached heights of
+    frame 9 where they are a crossing, scored by trimesh's closest points to the scan."""
+    from autoavatar_jax.body.model import pose_body
+    from autoavatar_jax.data.cache import Cache
+
+    out = tiny_experiment
+    cache = Cache(out / "cache-quick")
+    body = cache.body()
+    arrays = cache.arrays("chicken_wings")
+    vertices, normals = (a[0] for a in pose_body(body, np.asarray(arrays["poses"][10:11])))
+    held = np.asarray(arrays["heights"][9])
+    h_min, h_max = cache.height_range
+    held = np.where((held > h_min) & (held < h_max - (h_max - h_min) / 4), held, 0.0)
+    results = json.loads((out / "results.json").read_text())["interpolation"]
+    scan = cache.scan("chicken_wings", 10)[0]
+    for row, surface in (("Body (untrained)", vertices), ("Hold (untrained)", vertices + held[:, None] * normals)):
+        mesh = trimesh.Trimesh(surface, np.asarray(body.faces), process=False)
+        by_hand = 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
+        np.testing.assert_allclose(results[row]["scan_to_pred_mm"]["1"], by_hand, rtol=1e-3, err_msg=row)
+    assert results["Hold (untrained)"]["scan_to_pred_mm"]["1"] < results["Body (untrained)"]["scan_to_pred_mm"]["1"]
 
 
 def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):

@@ -4,7 +4,7 @@ python -m autoavatar_jax.data.synthetic4d --out DIR [--seed S] [--frames N] [--s
 
 Subject 90001 (male) performs DFaust's 14 motions with oscillator-driven soft tissue
 (`softtissue`: bulges along the surface normal of up to a few centimetres in jumps). Its scans
-are the deformed surface re-meshed to another topology, with a 4D scanner's 0.5 mm noise, holes
+are the deformed surface re-meshed to another topology, with a 4D scanner's 0.3 mm noise, holes
 at the armpits, soles and crown, and small detached fragments off the body; its AMASS poses
 carry a MoSh-like fitting error, smaller than the tissue's motion where the tissue is soft.
 Written under DIR:
@@ -58,7 +58,7 @@ class ScanSettings:
     """How scans depart from the true surface."""
 
     vertices: int = 12000
-    noise_m: float = 0.0005
+    noise_m: float = 0.0003
     fragments: tuple = (1, 3)
     fragment_distance_m: tuple = (0.15, 0.35)
     joint_error_deg: float = 0.3
