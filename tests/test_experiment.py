@@ -209,9 +209,11 @@ def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_a
 
     monkeypatch.setattr(dfaust, "train", refuse)
     monkeypatch.setattr(dfaust, "evaluate_sequence", refuse)
+    monkeypatch.setattr(dfaust, "evaluate_untrained", refuse)
     assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args]) == 0
     printed = capsys.readouterr().out
-    assert printed.count("finished before") == 2 and printed.count("done before") == 2
+    # Two trained methods, and the untrained body and hold.
+    assert printed.count("finished before") == 2 and printed.count("done before") == 4
     assert not [w for w in writes if "/eval/" in w or "/train/" in w or "/cache-" in w], writes
     assert any(w.endswith("results.md") for w in writes)  # the report is rebuilt
 
