@@ -29,8 +29,6 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.ndimage
 import trimesh
@@ -39,7 +37,7 @@ from tqdm import tqdm
 
 from autoavatar_jax import files
 from autoavatar_jax.body.io import save_body_model
-from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel, vertex_normals
+from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel, pose_body, vertex_normals
 from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from autoavatar_jax.body.synthetic import BUILT_IN_SIZES, synthetic_body
 from autoavatar_jax.body.uv import UVLayout, save_obj_uv
@@ -223,9 +221,6 @@ def generate_sequence(
     return stats
 
 
-_posed_normals = jax.jit(jax.vmap(vertex_normals, in_axes=(0, None)))
-
-
 def error_budget(model: BodyModel, truth) -> dict:
     """Where a sequence's scans depart from its fitted body, along the fitted body's normals:
     truth, a sequence's truth arrays (out/truth/90001/<sequence>.npz). Returns 'fit', 'static',
@@ -236,12 +231,10 @@ def error_budget(model: BodyModel, truth) -> dict:
     rest_normals = np.asarray(vertex_normals(model.v_template, model.faces))
     static = np.asarray(truth["static_tissue"])[..., None] * rest_normals
     dynamic = np.asarray(truth["dynamic_tissue"])[..., None] * rest_normals
-    zero = np.zeros_like(static)
-    fitted_body = deform(model, fitted, zero)
-    true_body = deform(model, true_poses, zero)
+    fitted_body, normals = pose_body(model, fitted)
+    true_body = deform(model, true_poses, np.zeros_like(static))
     with_static = deform(model, true_poses, static)
     with_tissue = deform(model, true_poses, static + dynamic)
-    normals = np.asarray(_posed_normals(jnp.asarray(fitted_body), model.faces))
     along = lambda a, b: np.einsum("tna,tna->tn", a - b, normals)  # noqa: E731
     return {"fit": along(true_body, fitted_body), "static": along(with_static, true_body),
             "dynamic": along(with_tissue, with_static)}
