@@ -14,7 +14,8 @@ from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate, soft_vertices
-from autoavatar_jax.data.synthetic4d import ScanSettings, error_budget, fitted_poses, generate_subject
+from autoavatar_jax.body.observers import extremity_mask
+from autoavatar_jax.data.synthetic4d import ScanSettings, error_budget, fitted_poses, generate_subject, scan_topology
 
 from helpers import count_writes
 
@@ -97,6 +98,23 @@ def test_scans_are_noisy_holed_remeshes_with_outliers(subject, small_body):
         assert np.percentile(on_surface, 99.9) < 0.004
         scan_body = trimesh.Trimesh(vertices, faces, process=False)
         assert not scan_body.is_watertight  # holes at the armpits, soles and crown
+
+
+def test_scan_vertices_spread_over_the_area_not_the_template_density(small_body):
+    """A scanner samples the surface evenly; the template is modelled densely at the face and
+    hands, so a re-meshing that followed its density would weight those by far the most."""
+    model, _ = small_body
+    template_vertices, template_faces = np.asarray(model.v_template), np.asarray(model.faces)
+    extremity = np.asarray(extremity_mask(np.asarray(model.lbs_weights))) > 0.5
+    template = trimesh.Trimesh(template_vertices, template_faces, process=False)
+    area_share = template.area_faces[extremity[template_faces].all(axis=1)].sum() / template.area
+    topology = scan_topology(model, 4000)
+    scan = topology.place(template_faces, template_vertices)
+    assert 3000 < len(scan) < 5000
+    nearest = cKDTree(template_vertices).query(scan)[1]
+    assert 0.7 * area_share < extremity[nearest].mean() < 1.4 * area_share
+    edges = np.linalg.norm(scan[topology.faces[:, 0]] - scan[topology.faces[:, 1]], axis=1)
+    assert np.percentile(edges, 95) < 4 * np.median(edges)
 
 
 def test_registrations_are_the_exact_deformed_template(subject, small_body):

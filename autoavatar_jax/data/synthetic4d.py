@@ -78,14 +78,35 @@ class ScanTopology:
         return np.einsum("sk,ska->sa", self.barycentric, corners)
 
 
+def uniform_remesh(vertices: np.ndarray, faces: np.ndarray, count: int) -> trimesh.Trimesh:
+    """About `count` vertices spread evenly over the surface (V,3), (F,3), as a structured-light
+    scanner samples it: the surface is subdivided finely, then its vertices are clustered in
+    cubes of one size and each cluster becomes its centroid (vertex clustering). A template
+    modelled densely at the face and hands (MakeHuman's) would otherwise hand those parts most
+    of the scan's vertices, and with them most of every per-vertex error. Where parts lie closer
+    than a cube, such as fingers, they fuse, as in a real scan."""
+    area = trimesh.Trimesh(vertices, faces, process=False).area
+    # Clusters of a smooth surface hold about 1.3 cube faces of area each.
+    cube = float(np.sqrt(1.3 * area / count))
+    fine_v, fine_f = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=cube / 3)
+    _, cluster, members = np.unique(np.floor(fine_v / cube).astype(np.int64), axis=0,
+                                    return_inverse=True, return_counts=True)
+    cluster = cluster.ravel()
+    centroids = np.zeros((len(members), 3))
+    np.add.at(centroids, cluster, fine_v)
+    centroids /= members[:, None]
+    merged = cluster[fine_f]
+    distinct = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & (merged[:, 0] != merged[:, 2])
+    merged = merged[distinct]
+    _, first = np.unique(np.sort(merged, axis=1), axis=0, return_index=True)
+    return trimesh.Trimesh(centroids, merged[np.sort(first)], process=False)
+
+
 def scan_topology(model: BodyModel, vertices: int) -> ScanTopology:
-    """Re-meshes the template (subdivision then quadric decimation, so no vertex or face of
-    the template survives) and cuts the holes a scanner leaves at armpits, soles and crown."""
+    """Re-meshes the template evenly (`uniform_remesh`, so no vertex or face of the template
+    survives) and cuts the holes a scanner leaves at armpits, soles and crown."""
     template = trimesh.Trimesh(np.asarray(model.v_template), np.asarray(model.faces), process=False)
-    fine_v, fine_f = trimesh.remesh.subdivide(template.vertices, template.faces)
-    while len(fine_f) < 3 * vertices:
-        fine_v, fine_f = trimesh.remesh.subdivide(fine_v, fine_f)
-    remeshed = trimesh.Trimesh(fine_v, fine_f).simplify_quadric_decimation(face_count=2 * vertices)
+    remeshed = uniform_remesh(template.vertices, template.faces, vertices)
     points, _, face_index = trimesh.proximity.closest_point(template, remeshed.vertices)
     barycentric = trimesh.triangles.points_to_barycentric(template.triangles[face_index], points)
     barycentric = np.clip(barycentric, 0.0, None)
