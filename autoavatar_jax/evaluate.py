@@ -7,10 +7,10 @@ the starts, which keeps every step's `Frame`, so meshing and the inside tests on
 Head, hands and feet keep the features of each rollout's first predicted frame (the paper's
 inference setting). `evaluate_sequence` yields one `StepRecord` per start and step.
 
-`evaluate_untrained` scores, at the same starts and steps, the two predictions that need no
-training and that every learned model has to beat: the fitted body itself ('body') and the
-last observed surface held on it ('hold': the body moved out along its normals by the heights
-of the frame before the first prediction).
+The untrained rows (`UNTRAINED`) are scored by the same code: 'body' is the untrained 'pose'
+model with the body prior (the fitted body's own signed distance), 'hold' the untrained 'ours'
+(the last observed surface held). They are where training starts, meshed and scored exactly
+as the trained models are, so a trained row below them shows what training added.
 """
 
 from __future__ import annotations
@@ -25,9 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
-from autoavatar_jax.body.model import pose_body
-from autoavatar_jax.body.observers import extremity_mask
-from autoavatar_jax.configs import EvaluationConfig
+from autoavatar_jax.configs import EvaluationConfig, ExperimentConfig
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.meshing import MeshResult, grid_for_box, mesh_sdf
 from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_prediction_mm, volume_change_mse
@@ -228,55 +226,17 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
                              mesh.queries, mesh.dense_queries)
 
 
-UNTRAINED = ("body", "hold")
+# The untrained rows and the method whose untrained model, with the body prior, each one is.
+UNTRAINED = {"body": "pose", "hold": "ours"}
 
 
-def untrained_surface(kind: str, vertices, normals, held, h_min: float, h_max: float):
-    """The vertices (N,3) of an untrained prediction on the body's faces: for 'body' the posed
-    body's vertices (N,3); for 'hold' those moved along its unit normals (N,3) by the held
-    heights (N,) where they are a crossing (`heights.crossed`), 0 elsewhere."""
+def untrained_config(kind: str, config: ExperimentConfig) -> ExperimentConfig:
+    """The configuration of an untrained row (`UNTRAINED`): its method with the body prior on,
+    everything else `config`'s, so its model is the one that method's training starts from."""
     if kind not in UNTRAINED:
-        raise ValueError(f"unknown untrained prediction {kind!r}; valid: {', '.join(UNTRAINED)}")
-    if kind == "body":
-        return np.asarray(vertices)
-    offset = np.where(np.asarray(crossed(held, h_min, h_max)), np.asarray(held), 0.0)
-    return np.asarray(vertices) + offset[:, None] * np.asarray(normals)
-
-
-def evaluate_untrained(kind: str, cache: Cache, name: str, first: int, stop: int, settings: EvaluationConfig,
-                       config: ModelConfig, scan_fractions: ScanFractions | None = None,
-                       progress=None) -> Iterator[StepRecord]:
-    """`evaluate_sequence` for an untrained prediction (`untrained_surface`), at the starts a
-    method of `config` is scored at; the surfaces are meshes on the body's faces, so nothing
-    is marching-cubed (queries 0) and the inside tests are those of the scans (`scan_inside`)."""
-    arrays = cache.arrays(name)
-    starts = first + start_frames(stop - first, reads_before(config), settings.horizon, settings.every)
-    body = cache.body()
-    faces = np.asarray(body.faces)
-    keep = extremity_mask(np.asarray(body.lbs_weights)) < 0.5
-    h_min, h_max = cache.height_range
-    needed = sorted(set(settings.steps) | set(settings.inside_steps))
-    for s, start in enumerate(int(t) for t in starts):
-        vertices, normals = pose_body(body, np.asarray(arrays["poses"][[start + k - 1 for k in needed]]))
-        held = np.asarray(arrays["heights"][start - 1])
-        surfaces = {k: untrained_surface(kind, v, n, held, h_min, h_max) for k, v, n in zip(needed, vertices, normals)}
-        fractions = {}
-        if scan_fractions is not None:
-            centers = scan_fractions.registrations[name]
-            for step in settings.inside_steps:
-                inside = functools.partial(scan_inside, surfaces[step], faces)
-                fractions[step] = (inside_fractions(inside, centers[start + step - 1], scan_fractions.offsets),
-                                   scan_fractions(name, start + step - 1))
-        for step in settings.steps:
-            frame = start + step - 1
-            distance = scan_to_prediction_mm(cache.scan(name, frame)[0], surfaces[step], faces)
-            volume = None
-            if fractions and step in settings.volume_steps:
-                (pred_a, scan_a), (pred_b, scan_b) = fractions[step - 1], fractions[step]
-                volume = volume_change_mse(np.stack([scan_a, scan_b]), np.stack([pred_a, pred_b]), keep)
-            if progress is not None:
-                progress.update(1)
-            yield StepRecord(name, s, start, step, frame, distance, volume, None, 0, 0)
+        raise ValueError(f"unknown untrained row {kind!r}; valid: {', '.join(UNTRAINED)}")
+    config = config.with_method(UNTRAINED[kind])
+    return dataclasses.replace(config, model=dataclasses.replace(config.model, body_prior=True))
 
 
 def count_records(cache: Cache, split: str, config: ModelConfig, settings: EvaluationConfig) -> int:

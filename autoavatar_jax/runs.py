@@ -245,6 +245,14 @@ def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, Experi
     return Avatar(state.params, context, config.model), config
 
 
+def untrained_avatar(cache, config: ExperimentConfig) -> Avatar:
+    """The Avatar a training run of `config` starts from (`init_state`, seeded by
+    config.train.seed) on cache's body (a `Cache` or its directory)."""
+    cache = cache if isinstance(cache, Cache) else Cache(cache)
+    context = cache.context(config.model)
+    return Avatar(init_state(config, context).params, context, config.model)
+
+
 class MetricsLog:
     """Appends logged steps to RUN/metrics.jsonl and, with TensorBoard on, writes the same
     scalars as event files in RUN (`tensorboard --logdir RUN`). tensorboard: True requires

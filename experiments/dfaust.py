@@ -10,7 +10,7 @@ DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped o
     data/, cache-<preset>/     the synthetic subject (if generated) and the preprocessing cache
     train/<method>/            training runs (python -m autoavatar_jax.train layout)
     eval/<method>.json         per-method scores; eval/<method>-meshes.npz meshes for renders
-    eval/body.json, hold.json  the untrained predictions' scores (the fitted body, the last surface held)
+    eval/body.json, hold.json  the untrained rows' scores (the untrained Pose and Ours with the body prior)
     results.json, results.md   both sets, both metrics, the paper's numbers labelled beside
     error_vs_rollout.png       errors against rollout length
     renders/                   predicted vs scan PNGs, a GIF of one extrapolation rollout per method
@@ -43,12 +43,12 @@ from autoavatar_jax.evaluate import (
     ScanFractions,
     count_records,
     evaluate_sequence,
-    evaluate_untrained,
     summarise,
+    untrained_config,
 )
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.autoavatar import METHODS
-from autoavatar_jax.runs import RunDir, load_run
+from autoavatar_jax.runs import RunDir, load_run, untrained_avatar
 from autoavatar_jax.sharding import data_mesh
 from autoavatar_jax.train import train
 from experiments import report
@@ -249,7 +249,7 @@ def run(args) -> int:
         started = time.perf_counter()
         print(f"[4/{NUM_STAGES}] evaluating {method}" + (" (untrained)" if method in UNTRAINED else ""), flush=True)
         if method in UNTRAINED:
-            _evaluate_untrained(cache, out, config, method, scan_fractions, show)
+            _evaluate_untrained(cache, out, config, method, scan_fractions, show, args.devices)
         else:
             _evaluate_method(cache, out, config.with_method(method), scan_fractions, show, args.devices)
         timed(f"evaluation {method}", started)
@@ -292,56 +292,51 @@ def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume:
 
 def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fractions, show: bool,
                      devices: int | None = None) -> None:
-    """Scores one method on both sets; writes eval/<method>.json and the meshes of the renders:
-    the first start of every sequence at the reported steps, and every step of the first
-    extrapolation start (the GIF), all from the evaluation's own rollouts."""
-    method = config.model.method
-    run_dir = out / "train" / method
+    """Scores one trained method on both sets (`_evaluate_avatar`)."""
+    run_dir = out / "train" / config.model.method
     avatar, trained = load_run(run_dir, cache)
     if trained != config:
         raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
                          "pass --force to start over")
-    evaluation = config.evaluation
+    _evaluate_avatar(cache, out, config.model.method, avatar, config.evaluation, scan_fractions, show, devices)
+
+
+def _evaluate_untrained(cache: Cache, out: Path, config: ExperimentConfig, kind: str, scan_fractions, show: bool,
+                        devices: int | None = None) -> None:
+    """Scores an untrained row (`evaluate.UNTRAINED`) on both sets, keeping no meshes."""
+    avatar = untrained_avatar(cache, untrained_config(kind, config))
+    _evaluate_avatar(cache, out, kind, avatar, config.evaluation, scan_fractions, show, devices, keep_meshes=False)
+
+
+def _evaluate_avatar(cache: Cache, out: Path, row: str, avatar, evaluation, scan_fractions, show: bool,
+                     devices: int | None = None, keep_meshes: bool = True) -> None:
+    """Scores an avatar on both sets; writes eval/<row>.json and, with keep_meshes, the meshes
+    of the renders: the first start of every sequence at the reported steps, and every step
+    of the first extrapolation start (the GIF), all from the evaluation's own rollouts."""
     mesh = data_mesh(devices)
     gif_name = _gif_sequence(cache)
     every_step = tuple(range(1, evaluation.horizon + 1))
     scores, meshes = {}, []
     for split in report.SETS:
         started = time.perf_counter()
-        total = count_records(cache, split, config.model, evaluation)
+        total = count_records(cache, split, avatar.config, evaluation)
         records = []
-        with tqdm(total=total, desc=f"{method} {split}", unit="mesh", disable=not show) as bar:
+        with tqdm(total=total, desc=f"{row} {split}", unit="mesh", disable=not show) as bar:
             for name, first, stop in cache.split(split):
-                extra = every_step if (split, name) == ("extrapolation", gif_name) else ()
+                extra = every_step if keep_meshes and (split, name) == ("extrapolation", gif_name) else ()
                 if extra:
                     bar.total += len(extra) - len(evaluation.steps)
                 for record in evaluate_sequence(avatar, cache, name, first, stop, evaluation, scan_fractions,
-                                                keep_mesh=lambda start_index, step: start_index == 0,
+                                                keep_mesh=lambda start_index, step: keep_meshes and start_index == 0,
                                                 extra_steps=extra, progress=bar, mesh=mesh):
                     records.append(record)
                     if record.mesh is not None:
                         meshes.append(report.MeshRecord(split, name, record.start, record.step,
                                                         record.mesh.vertices, record.mesh.faces))
         scores[split] = {**summarise(records, evaluation), "seconds": round(time.perf_counter() - started, 1)}
-    report.save_meshes(out / "eval" / f"{method}-meshes.npz", meshes)
-    files.write_json(out / "eval" / f"{method}.json", scores)
-
-
-def _evaluate_untrained(cache: Cache, out: Path, config: ExperimentConfig, kind: str, scan_fractions,
-                        show: bool) -> None:
-    """Scores an untrained prediction (`evaluate.UNTRAINED`) on both sets, at the starts of
-    'ours'; writes eval/<kind>.json."""
-    evaluation, model = config.evaluation, config.with_method("ours").model
-    scores = {}
-    for split in report.SETS:
-        started = time.perf_counter()
-        with tqdm(total=count_records(cache, split, model, evaluation), desc=f"{kind} {split}", unit="surface",
-                  disable=not show) as bar:
-            records = [record for name, first, stop in cache.split(split)
-                       for record in evaluate_untrained(kind, cache, name, first, stop, evaluation, model,
-                                                        scan_fractions, progress=bar)]
-        scores[split] = {**summarise(records, evaluation), "seconds": round(time.perf_counter() - started, 1)}
-    files.write_json(out / "eval" / f"{kind}.json", scores)
+    if keep_meshes:
+        report.save_meshes(out / "eval" / f"{row}-meshes.npz", meshes)
+    files.write_json(out / "eval" / f"{row}.json", scores)
 
 
 def _gif_sequence(cache: Cache) -> str:

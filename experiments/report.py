@@ -100,10 +100,11 @@ def markdown_tables(results: dict, settings: dict) -> str:
                 lines.append(f"| {name} | {method} (paper, real DFaust) | "
                              + " | ".join(_cell(paper.get(s), metric) for s in steps) + " |")
         lines.append("")
-    lines += ["Rows marked 'untrained' need no training: the fitted body itself, and the last observed "
-              "surface held on it (the body moved along its normals by the heights of the frame before the "
-              "first prediction); a learned model has to beat both. A '(... prior)' row starts from that "
-              "prediction (the quick preset's body prior, an addition to the paper). Rows marked 'paper' "
+    lines += ["Rows marked 'untrained' are the models before any training step, with the body prior (an "
+              "addition to the paper): Body is the untrained Pose (the fitted body's own signed distance), "
+              "Hold the untrained Ours (the last observed surface held). They are meshed and scored exactly "
+              "as the trained rows, so a trained row below its untrained one shows what training added. A "
+              "'(... prior)' row was trained from that start. Rows marked 'paper' "
               "are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, full training); they "
               "are there for scale, not as a like-for-like comparison.", ""]
     timings = settings.get("timings", {})

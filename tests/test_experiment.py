@@ -146,25 +146,51 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
 def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
     """Body and Hold at step 1 of the interpolation start (frame 10 of chicken_wings): the
-    fitted body of frame 10, and that body moved along its normals by the cached heights of
-    frame 9 where they are a crossing, scored by trimesh's closest points to the scan."""
+    untrained 'pose' and 'ours' models with the body prior, seeded as the trained runs, their
+    SDFs sampled densely on the evaluation's grid, meshed by scikit-image and scored by
+    trimesh's closest points to the scan. At this coarse grid both lie near the explicit
+    surfaces they stand for: the fitted body, and the body moved along its normals by the
+    cached heights of frame 9."""
+    import jax
+    from skimage.measure import marching_cubes
+
     from autoavatar_jax.body.model import pose_body
     from autoavatar_jax.data.cache import Cache
+    from autoavatar_jax.evaluate import untrained_config
+    from autoavatar_jax.meshing import grid_for_box
+    from autoavatar_jax.model.heights import crossed
+    from autoavatar_jax.runs import RunDir, untrained_avatar
 
     out = tiny_experiment
     cache = Cache(out / "cache-quick")
-    body = cache.body()
+    config = RunDir(out / "train" / "ours").config()
     arrays = cache.arrays("chicken_wings")
+    scan = cache.scan("chicken_wings", 10)[0]
+    body = cache.body()
     vertices, normals = (a[0] for a in pose_body(body, np.asarray(arrays["poses"][10:11])))
     held = np.asarray(arrays["heights"][9])
     h_min, h_max = cache.height_range
-    held = np.where((held > h_min) & (held < h_max - (h_max - h_min) / 4), held, 0.0)
+    held = np.where(np.asarray(crossed(held, h_min, h_max)), held, 0.0)
     results = json.loads((out / "results.json").read_text())["interpolation"]
-    scan = cache.scan("chicken_wings", 10)[0]
-    for row, surface in (("Body (untrained)", vertices), ("Hold (untrained)", vertices + held[:, None] * normals)):
-        mesh = trimesh.Trimesh(surface, np.asarray(body.faces), process=False)
+    evaluation = config.evaluation
+    grid = grid_for_box(vertices.min(0), vertices.max(0), evaluation.mesh_resolution, evaluation.mesh_margin,
+                        evaluation.start_resolution)
+    axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+    explicit = {"body": vertices, "hold": vertices + held[:, None] * normals}
+    for kind, row in (("body", "Body (untrained)"), ("hold", "Hold (untrained)")):
+        avatar = untrained_avatar(cache, untrained_config(kind, config))
+        m = avatar.config
+        poses = np.asarray(arrays["poses"][10 - m.pose_frames + 1 : 11])
+        frame = jax.jit(avatar.frame)(np.asarray(arrays["heights"][10 - m.history : 10]), poses)
+        sdf = np.asarray(jax.jit(avatar.sdf)(frame, points)).reshape(grid.shape)
+        mesh_vertices, mesh_faces, _, _ = marching_cubes(sdf, 0.0, spacing=(grid.voxel,) * 3)
+        mesh = trimesh.Trimesh(mesh_vertices + grid.origin, mesh_faces, process=False)
         by_hand = 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
-        np.testing.assert_allclose(results[row]["scan_to_pred_mm"]["1"], by_hand, rtol=1e-3, err_msg=row)
+        np.testing.assert_allclose(results[row]["scan_to_pred_mm"]["1"], by_hand, rtol=2e-2, err_msg=row)
+        surface = trimesh.Trimesh(explicit[kind], np.asarray(body.faces), process=False)
+        to_surface = 1000.0 * trimesh.proximity.closest_point(surface, scan)[1].mean()
+        assert abs(by_hand - to_surface) < 0.5 * grid.voxel * 1000.0, (row, by_hand, to_surface)
     assert results["Hold (untrained)"]["scan_to_pred_mm"]["1"] < results["Body (untrained)"]["scan_to_pred_mm"]["1"]
 
 
@@ -209,7 +235,6 @@ def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_a
 
     monkeypatch.setattr(dfaust, "train", refuse)
     monkeypatch.setattr(dfaust, "evaluate_sequence", refuse)
-    monkeypatch.setattr(dfaust, "evaluate_untrained", refuse)
     assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args]) == 0
     printed = capsys.readouterr().out
     # Two trained methods, and the untrained body and hold.
