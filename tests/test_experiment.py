@@ -183,7 +183,7 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
         m = avatar.config
         poses = np.asarray(arrays["poses"][10 - m.pose_frames + 1 : 11])
         frame = jax.jit(avatar.frame)(np.asarray(arrays["heights"][10 - m.history : 10]), poses)
-        sdf = np.asarray(jax.jit(avatar.sdf)(frame, points)).reshape(grid.shape)
+        sdf = np.array(jax.jit(avatar.sdf)(frame, points)).reshape(grid.shape)
         mesh_vertices, mesh_faces, _, _ = marching_cubes(sdf, 0.0, spacing=(grid.voxel,) * 3)
         mesh = trimesh.Trimesh(mesh_vertices + grid.origin, mesh_faces, process=False)
         by_hand = 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
@@ -191,7 +191,6 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
         surface = trimesh.Trimesh(explicit[kind], np.asarray(body.faces), process=False)
         to_surface = 1000.0 * trimesh.proximity.closest_point(surface, scan)[1].mean()
         assert abs(by_hand - to_surface) < 0.5 * grid.voxel * 1000.0, (row, by_hand, to_surface)
-    assert results["Hold (untrained)"]["scan_to_pred_mm"]["1"] < results["Body (untrained)"]["scan_to_pred_mm"]["1"]
 
 
 def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):

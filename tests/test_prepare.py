@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from autoavatar_jax import files
 from autoavatar_jax.body.io import load_body_model
 from autoavatar_jax.body.model import lbs, pose_body
+from autoavatar_jax.body.observers import extremity_mask
 from autoavatar_jax.body.uv import load_uv_layout
 from autoavatar_jax.configs import get_config
 from autoavatar_jax.data import formats, prepare
@@ -232,8 +233,11 @@ def test_flipped_scan_gives_the_same_heights(subject):
     frame = prepare.prepare_frame(scan_v, scan_f, vertices[0], normals[0], settings, 0)
     flipped = prepare.prepare_frame(scan_v, scan_f[:, ::-1], vertices[0], normals[0], settings, 0)
     difference = np.abs(frame["heights"] - flipped["heights"])
-    # Decimation may break ties differently on the flipped input; the surface is the same.
-    assert np.median(difference) == 0.0 and difference.max() < 0.002
+    # Decimation may break ties differently on the flipped input, and where the scanner fused
+    # parts (fingers) its surface is not a manifold, so a few lines there may end elsewhere.
+    extremity = extremity_mask(np.asarray(body.lbs_weights)) > 0.5
+    assert np.median(difference) == 0.0 and np.mean(difference > 0.002) < 0.005, np.sort(difference)[-20:]
+    assert difference[~extremity].max() < 0.002, (np.flatnonzero(difference > 0.002), extremity.mean())
     np.testing.assert_array_equal(frame["heights"], arrays["jumping_jacks"]["heights"][0])
 
 
