@@ -235,7 +235,7 @@ def test_flipped_scan_gives_the_same_heights(subject):
     difference = np.abs(frame["heights"] - flipped["heights"])
     # Decimation may break ties differently on the flipped input, and where the scanner fused
     # parts (fingers) its surface is not a manifold, so a few lines there may end elsewhere.
-    extremity = extremity_mask(np.asarray(body.lbs_weights)) > 0.5
+    extremity = extremity_mask(np.asarray(body.model.lbs_weights)) > 0.5
     assert np.median(difference) == 0.0 and np.mean(difference > 0.002) < 0.005, np.sort(difference)[-20:]
     assert difference[~extremity].max() < 0.002, (np.flatnonzero(difference > 0.002), extremity.mean())
     np.testing.assert_array_equal(frame["heights"], arrays["jumping_jacks"]["heights"][0])
