@@ -115,6 +115,11 @@ def test_scan_vertices_spread_over_the_area_not_the_template_density(small_body)
     assert 0.7 * area_share < extremity[nearest].mean() < 1.4 * area_share
     edges = np.linalg.norm(scan[topology.faces[:, 0]] - scan[topology.faces[:, 1]], axis=1)
     assert np.percentile(edges, 95) < 4 * np.median(edges)
+    # Wound consistently and outwards, as a scanner's reconstruction is.
+    mesh = trimesh.Trimesh(scan, topology.faces, process=False)
+    assert mesh.is_winding_consistent
+    _, _, nearest = trimesh.proximity.closest_point(template, mesh.triangles_center)
+    assert np.mean(np.einsum("fa,fa->f", mesh.face_normals, template.face_normals[nearest]) > 0) > 0.99
 
 
 def test_registrations_are_the_exact_deformed_template(subject, small_body):

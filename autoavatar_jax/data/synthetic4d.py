@@ -84,10 +84,13 @@ def uniform_remesh(vertices: np.ndarray, faces: np.ndarray, count: int) -> trime
     cubes of one size and each cluster becomes its centroid (vertex clustering). A template
     modelled densely at the face and hands (MakeHuman's) would otherwise hand those parts most
     of the scan's vertices, and with them most of every per-vertex error. Where parts lie closer
-    than a cube, such as fingers, they fuse, as in a real scan."""
-    area = trimesh.Trimesh(vertices, faces, process=False).area
+    than a cube, such as fingers, clusters fuse them; the faces folded over there are turned
+    to the surface's side and those left on an edge with more than two faces, or wound against
+    a neighbour, are dropped, so the scan has small holes there, as a real one does, and stays
+    consistently wound."""
+    surface = trimesh.Trimesh(vertices, faces, process=False)
     # Clusters of a smooth surface hold about 1.3 cube faces of area each.
-    cube = float(np.sqrt(1.3 * area / count))
+    cube = float(np.sqrt(1.3 * surface.area / count))
     fine_v, fine_f = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=cube / 3)
     _, cluster, members = np.unique(np.floor(fine_v / cube).astype(np.int64), axis=0,
                                     return_inverse=True, return_counts=True)
@@ -99,7 +102,21 @@ def uniform_remesh(vertices: np.ndarray, faces: np.ndarray, count: int) -> trime
     distinct = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & (merged[:, 0] != merged[:, 2])
     merged = merged[distinct]
     _, first = np.unique(np.sort(merged, axis=1), axis=0, return_index=True)
-    return trimesh.Trimesh(centroids, merged[np.sort(first)], process=False)
+    merged = merged[np.sort(first)]
+    corners = centroids[merged]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    _, _, nearest_face = trimesh.proximity.closest_point(surface, corners.mean(axis=1))
+    folded = np.einsum("fa,fa->f", normals, surface.face_normals[nearest_face]) < 0
+    merged[folded] = merged[folded][:, ::-1]
+    while len(merged):
+        directed = merged[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        _, edge, shared = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
+        _, same_way, repeated = np.unique(directed, axis=0, return_inverse=True, return_counts=True)
+        bad = ((shared[edge.ravel()] > 2) | (repeated[same_way.ravel()] > 1)).reshape(-1, 3).any(axis=1)
+        if not bad.any():
+            break
+        merged = merged[~bad]
+    return trimesh.Trimesh(centroids, merged, process=False)
 
 
 def scan_topology(model: BodyModel, vertices: int) -> ScanTopology:
