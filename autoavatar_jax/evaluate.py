@@ -6,6 +6,11 @@ All starts of a sequence roll out together: one jitted `model.avatar.rollout` `v
 the starts, which keeps every step's `Frame`, so meshing and the inside tests only decode.
 Head, hands and feet keep the features of each rollout's first predicted frame (the paper's
 inference setting). `evaluate_sequence` yields one `StepRecord` per start and step.
+
+The untrained rows (`UNTRAINED`) are scored by the same code: 'body' is the untrained 'pose'
+model with the body prior (the fitted body's own signed distance), 'hold' the untrained 'ours'
+(the last observed surface held). They are where training starts, meshed and scored exactly
+as the trained models are, so a trained row below them shows what training added.
 """
 
 from __future__ import annotations
@@ -20,12 +25,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
-from autoavatar_jax.configs import EvaluationConfig
+from autoavatar_jax.configs import EvaluationConfig, ExperimentConfig
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.meshing import MeshResult, grid_for_box, mesh_sdf
 from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_prediction_mm, volume_change_mse
 from autoavatar_jax.model.autoavatar import Frame, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, Rollout, rollout
+from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.sharding import replicate, shard_leading
 
 
@@ -122,10 +128,11 @@ def frame_mesh(avatar: Avatar, frame: Frame, settings: EvaluationConfig) -> Mesh
                     lipschitz=settings.lipschitz)
 
 
-def height_errors(predicted, truth, h_min: float):
+def height_errors(predicted, truth, h_min: float, h_max: float):
     """Mean |predicted - truth| (K,) per step over the vertices where the ground truth found a
-    crossing; predicted, truth (S,K,N). A cheap diagnostic beside the mesh metrics."""
-    valid = truth > h_min
+    crossing (`heights.crossed`); predicted, truth (S,K,N). A cheap diagnostic beside the mesh
+    metrics."""
+    valid = crossed(truth, h_min, h_max)
     return jnp.sum(jnp.abs(predicted - truth) * valid, axis=(0, 2)) / jnp.maximum(jnp.sum(valid, axis=(0, 2)), 1)
 
 
@@ -217,6 +224,19 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
                 progress.update(1)
             yield StepRecord(name, s, start, step, frame, distance, volume, mesh if keep_mesh(s, step) else None,
                              mesh.queries, mesh.dense_queries)
+
+
+# The untrained rows and the method whose untrained model, with the body prior, each one is.
+UNTRAINED = {"body": "pose", "hold": "ours"}
+
+
+def untrained_config(kind: str, config: ExperimentConfig) -> ExperimentConfig:
+    """The configuration of an untrained row (`UNTRAINED`): its method with the body prior on,
+    everything else `config`'s, so its model is the one that method's training starts from."""
+    if kind not in UNTRAINED:
+        raise ValueError(f"unknown untrained row {kind!r}; valid: {', '.join(UNTRAINED)}")
+    config = config.with_method(UNTRAINED[kind])
+    return dataclasses.replace(config, model=dataclasses.replace(config.model, body_prior=True))
 
 
 def count_records(cache: Cache, split: str, config: ModelConfig, settings: EvaluationConfig) -> int:

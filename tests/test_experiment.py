@@ -17,7 +17,7 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     out = tiny_experiment
     results = json.loads((out / "results.json").read_text())
     for split, starts in (("interpolation", 1), ("extrapolation", 2)):
-        for method in ("Ours", "Pose"):
+        for method in ("Ours (hold prior)", "Pose (body prior)", "Body (untrained)", "Hold (untrained)"):
             scores = results[split][method]
             # 12 frames, a start every 4 with 3 before and 2 from it: interpolation [6, 12)
             # starts at 10 only, extrapolation [0, 12) at 4 and 8.
@@ -29,12 +29,13 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     assert results["settings"]["evaluation"]["steps"] == [1, 2]
     assert results["paper_table_1"]["extrapolation"]["Ours"]["scan_to_pred_mm"][0] == 1.150
     markdown = (out / "results.md").read_text()
-    assert "**Ours** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
+    assert "**Ours (hold prior)** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
+    assert "**Hold (untrained)** (this run)" in markdown and "Rows marked 'untrained'" in markdown
     assert (out / "error_vs_rollout.png").stat().st_size > 10_000
     assert sorted(p.name for p in (out / "renders").glob("*.gif")) == ["rollout_ours.gif", "rollout_pose.gif"]
     assert len(list((out / "renders").glob("*.png"))) >= 2
     timings = json.loads((out / "timings.json").read_text())
-    assert {"data", "preprocessing", "training ours", "evaluation pose", "report"} <= set(timings)
+    assert {"data", "preprocessing", "training ours", "evaluation pose", "evaluation hold", "report"} <= set(timings)
     # The meshes kept for the renders: each evaluation sequence's first start at both reported
     # steps, and every step of the GIF's (which here are the same two).
     meshes = report.load_meshes(out / "eval" / "ours-meshes.npz")
@@ -108,7 +109,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
     settings = config.evaluation
     assert settings.mesh_resolution == 32
-    scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours"]
+    scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours (hold prior)"]
     for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):
         body = pose_body(context.body, poses[frame : frame + 1])[0][0]
         grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
@@ -141,6 +142,55 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     keep = np.asarray(context.extremity) < 0.5
     volume = volume_change_mse(np.stack(scanned), np.stack(predicted), keep)
     np.testing.assert_allclose(scores["volume_change_mse"]["2"], volume, rtol=1e-5)
+
+
+def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
+    """Body and Hold at step 1 of the interpolation start (frame 10 of chicken_wings): the
+    untrained 'pose' and 'ours' models with the body prior, seeded as the trained runs, their
+    SDFs sampled densely on the evaluation's grid, meshed by scikit-image and scored by
+    trimesh's closest points to the scan. At this coarse grid both lie near the explicit
+    surfaces they stand for: the fitted body, and the body moved along its normals by the
+    cached heights of frame 9."""
+    import jax
+    from skimage.measure import marching_cubes
+
+    from autoavatar_jax.body.model import pose_body
+    from autoavatar_jax.data.cache import Cache
+    from autoavatar_jax.evaluate import untrained_config
+    from autoavatar_jax.meshing import grid_for_box
+    from autoavatar_jax.model.heights import crossed
+    from autoavatar_jax.runs import RunDir, untrained_avatar
+
+    out = tiny_experiment
+    cache = Cache(out / "cache-quick")
+    config = RunDir(out / "train" / "ours").config()
+    arrays = cache.arrays("chicken_wings")
+    scan = cache.scan("chicken_wings", 10)[0]
+    body = cache.body()
+    vertices, normals = (a[0] for a in pose_body(body, np.asarray(arrays["poses"][10:11])))
+    held = np.asarray(arrays["heights"][9])
+    h_min, h_max = cache.height_range
+    held = np.where(np.asarray(crossed(held, h_min, h_max)), held, 0.0)
+    results = json.loads((out / "results.json").read_text())["interpolation"]
+    evaluation = config.evaluation
+    grid = grid_for_box(vertices.min(0), vertices.max(0), evaluation.mesh_resolution, evaluation.mesh_margin,
+                        evaluation.start_resolution)
+    axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+    explicit = {"body": vertices, "hold": vertices + held[:, None] * normals}
+    for kind, row in (("body", "Body (untrained)"), ("hold", "Hold (untrained)")):
+        avatar = untrained_avatar(cache, untrained_config(kind, config))
+        m = avatar.config
+        poses = np.asarray(arrays["poses"][10 - m.pose_frames + 1 : 11])
+        frame = jax.jit(avatar.frame)(np.asarray(arrays["heights"][10 - m.history : 10]), poses)
+        sdf = np.array(jax.jit(avatar.sdf)(frame, points)).reshape(grid.shape)
+        mesh_vertices, mesh_faces, _, _ = marching_cubes(sdf, 0.0, spacing=(grid.voxel,) * 3)
+        mesh = trimesh.Trimesh(mesh_vertices + grid.origin, mesh_faces, process=False)
+        by_hand = 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
+        np.testing.assert_allclose(results[row]["scan_to_pred_mm"]["1"], by_hand, rtol=2e-2, err_msg=row)
+        surface = trimesh.Trimesh(explicit[kind], np.asarray(body.faces), process=False)
+        to_surface = 1000.0 * trimesh.proximity.closest_point(surface, scan)[1].mean()
+        assert abs(by_hand - to_surface) < 0.5 * grid.voxel * 1000.0, (row, by_hand, to_surface)
 
 
 def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):
@@ -186,7 +236,8 @@ def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_a
     monkeypatch.setattr(dfaust, "evaluate_sequence", refuse)
     assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args]) == 0
     printed = capsys.readouterr().out
-    assert printed.count("finished before") == 2 and printed.count("done before") == 2
+    # Two trained methods, and the untrained body and hold.
+    assert printed.count("finished before") == 2 and printed.count("done before") == 4
     assert not [w for w in writes if "/eval/" in w or "/train/" in w or "/cache-" in w], writes
     assert any(w.endswith("results.md") for w in writes)  # the report is rebuilt
 

@@ -97,8 +97,9 @@ def test_cache_layout_and_shapes(subject):
             assert faces.min() == 0 and faces.max() == len(vertices) - 1
             # Unreferenced vertices were dropped.
             assert len(np.unique(faces)) == len(vertices)
-            # Decimated to about 10000 vertices from a larger scan.
-            assert 8000 < len(vertices) <= 10500
+            # Decimated to about 10000 vertices (20000 faces) from a larger scan; the holes'
+            # boundaries take some more vertices for the same faces.
+            assert 8000 < len(vertices) <= 11000
         assert np.all(np.isfinite(a["heights"]))
         assert a["heights"].min() >= H_MIN and a["heights"].max() <= H_MAX
         # Most heights sit inside the search range, so they were found, not defaulted.
@@ -174,21 +175,21 @@ def box(extents, centre, flip=False):
     return mesh.vertices, mesh.faces[:, ::-1] if flip else mesh.faces
 
 
-def test_ray_heights_take_the_first_exit_within_range():
+def test_ray_heights_take_the_first_exit_within_range_and_h_max_inside_throughout():
     big_v, big_f = box([1.0, 1.0, 1.0], [0.0, 0.0, 0.0])
     small_v, small_f = box([0.1, 0.1, 0.02], [0.0, 0.0, 0.61])
     vertices = np.concatenate([big_v, small_v])
     faces = np.concatenate([big_f, small_f + len(big_v)])
     points = np.array([
         [0.01, 0.02, 0.47],  # inside, leaves the top at 0.5: h = 0.03
-        [0.01, 0.02, 0.30],  # inside, the top is out of reach: h_min
+        [0.01, 0.02, 0.30],  # inside, the top is out of reach: inside throughout, h_max
         [0.01, 0.02, 0.58],  # outside: enters the small box at 0.60 (ignored), leaves at 0.62
         [0.30, 0.20, 0.45],  # leaves the top at 0.5 before reaching anything else: h = 0.05
         [0.01, 0.02, 0.99],  # outside everything: h_min
     ])  # fmt: skip
     normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
     heights = prepare.ray_heights(vertices, faces, points, normals, H_MIN, H_MAX)
-    np.testing.assert_allclose(heights, [0.03, H_MIN, 0.04, 0.05, H_MIN], atol=1e-6)
+    np.testing.assert_allclose(heights, [0.03, H_MAX, 0.04, 0.05, H_MIN], atol=1e-6)
     # Inward-wound faces are entered, never left, where the outward ones were left.
     flipped = prepare.ray_heights(vertices, faces[:, ::-1], points, normals, H_MIN, H_MAX)
     np.testing.assert_allclose(flipped, [H_MIN, H_MIN, 0.02, H_MIN, H_MIN], atol=1e-6)
@@ -232,8 +233,10 @@ def test_flipped_scan_gives_the_same_heights(subject):
     frame = prepare.prepare_frame(scan_v, scan_f, vertices[0], normals[0], settings, 0)
     flipped = prepare.prepare_frame(scan_v, scan_f[:, ::-1], vertices[0], normals[0], settings, 0)
     difference = np.abs(frame["heights"] - flipped["heights"])
-    # Decimation may break ties differently on the flipped input; the surface is the same.
-    assert np.median(difference) == 0.0 and difference.max() < 0.002
+    # Decimation may break ties differently on the flipped input: the surface is the same, but
+    # a line that crosses it more than once (between arm and torso, at the fused fingers) may
+    # take another crossing first on a few vertices.
+    assert np.median(difference) == 0.0 and np.mean(difference > 0.002) < 0.005, np.sort(difference)[-20:]
     np.testing.assert_array_equal(frame["heights"], arrays["jumping_jacks"]["heights"][0])
 
 

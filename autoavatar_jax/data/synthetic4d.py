@@ -3,9 +3,11 @@
 python -m autoavatar_jax.data.synthetic4d --out DIR [--seed S] [--frames N] [--sequences a,b]
 
 Subject 90001 (male) performs DFaust's 14 motions with oscillator-driven soft tissue
-(`softtissue`). Its scans are the deformed surface re-meshed to another topology, with 1 mm
-noise, holes at the armpits, soles and crown, and small detached fragments off the body; its
-AMASS poses carry a MoSh-like fitting error. Written under DIR:
+(`softtissue`: bulges along the surface normal of up to a few centimetres in jumps). Its scans
+are the deformed surface re-meshed to another topology, with a 4D scanner's 0.3 mm noise, holes
+at the armpits, soles and crown, and small detached fragments off the body; its AMASS poses
+carry a MoSh-like fitting error, smaller than the tissue's motion where the tissue is soft.
+Written under DIR:
 
   DFaust_67/90001/90001_<sequence>_poses.npz, DFaust_67/90001/shape.npz   (AMASS, z-up)
   scans/90001/<sequence>/<sequence>.<frame:06d>.ply                      (y-up)
@@ -35,7 +37,7 @@ from tqdm import tqdm
 
 from autoavatar_jax import files
 from autoavatar_jax.body.io import save_body_model
-from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel
+from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel, pose_body, vertex_normals
 from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from autoavatar_jax.body.synthetic import BUILT_IN_SIZES, synthetic_body
 from autoavatar_jax.body.uv import UVLayout, save_obj_uv
@@ -54,11 +56,11 @@ class ScanSettings:
     """How scans depart from the true surface."""
 
     vertices: int = 12000
-    noise_m: float = 0.001
+    noise_m: float = 0.0003
     fragments: tuple = (1, 3)
     fragment_distance_m: tuple = (0.15, 0.35)
-    joint_error_deg: float = 1.0
-    root_error_m: float = 0.003
+    joint_error_deg: float = 0.3
+    root_error_m: float = 0.001
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,14 +78,52 @@ class ScanTopology:
         return np.einsum("sk,ska->sa", self.barycentric, corners)
 
 
+def uniform_remesh(vertices: np.ndarray, faces: np.ndarray, count: int) -> trimesh.Trimesh:
+    """About `count` vertices spread evenly over the surface (V,3), (F,3), as a structured-light
+    scanner samples it: the surface is subdivided finely, then its vertices are clustered in
+    cubes of one size and each cluster becomes its centroid (vertex clustering). A template
+    modelled densely at the face and hands (MakeHuman's) would otherwise hand those parts most
+    of the scan's vertices, and with them most of every per-vertex error. Where parts lie closer
+    than a cube, such as fingers, clusters fuse them; the faces folded over there are turned
+    to the surface's side and those left on an edge with more than two faces, or wound against
+    a neighbour, are dropped, so the scan has small holes there, as a real one does, and stays
+    consistently wound."""
+    surface = trimesh.Trimesh(vertices, faces, process=False)
+    # Clusters of a smooth surface hold about 1.3 cube faces of area each.
+    cube = float(np.sqrt(1.3 * surface.area / count))
+    fine_v, fine_f = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=cube / 3)
+    _, cluster, members = np.unique(np.floor(fine_v / cube).astype(np.int64), axis=0,
+                                    return_inverse=True, return_counts=True)
+    cluster = cluster.ravel()
+    centroids = np.zeros((len(members), 3))
+    np.add.at(centroids, cluster, fine_v)
+    centroids /= members[:, None]
+    merged = cluster[fine_f]
+    distinct = (merged[:, 0] != merged[:, 1]) & (merged[:, 1] != merged[:, 2]) & (merged[:, 0] != merged[:, 2])
+    merged = merged[distinct]
+    _, first = np.unique(np.sort(merged, axis=1), axis=0, return_index=True)
+    merged = merged[np.sort(first)]
+    corners = centroids[merged]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    _, _, nearest_face = trimesh.proximity.closest_point(surface, corners.mean(axis=1))
+    folded = np.einsum("fa,fa->f", normals, surface.face_normals[nearest_face]) < 0
+    merged[folded] = merged[folded][:, ::-1]
+    while len(merged):
+        directed = merged[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        _, edge, shared = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
+        _, same_way, repeated = np.unique(directed, axis=0, return_inverse=True, return_counts=True)
+        bad = ((shared[edge.ravel()] > 2) | (repeated[same_way.ravel()] > 1)).reshape(-1, 3).any(axis=1)
+        if not bad.any():
+            break
+        merged = merged[~bad]
+    return trimesh.Trimesh(centroids, merged, process=False)
+
+
 def scan_topology(model: BodyModel, vertices: int) -> ScanTopology:
-    """Re-meshes the template (subdivision then quadric decimation, so no vertex or face of
-    the template survives) and cuts the holes a scanner leaves at armpits, soles and crown."""
+    """Re-meshes the template evenly (`uniform_remesh`, so no vertex or face of the template
+    survives) and cuts the holes a scanner leaves at armpits, soles and crown."""
     template = trimesh.Trimesh(np.asarray(model.v_template), np.asarray(model.faces), process=False)
-    fine_v, fine_f = trimesh.remesh.subdivide(template.vertices, template.faces)
-    while len(fine_f) < 3 * vertices:
-        fine_v, fine_f = trimesh.remesh.subdivide(fine_v, fine_f)
-    remeshed = trimesh.Trimesh(fine_v, fine_f).simplify_quadric_decimation(face_count=2 * vertices)
+    remeshed = uniform_remesh(template.vertices, template.faces, vertices)
     points, _, face_index = trimesh.proximity.closest_point(template, remeshed.vertices)
     barycentric = trimesh.triangles.points_to_barycentric(template.triangles[face_index], points)
     barycentric = np.clip(barycentric, 0.0, None)
@@ -157,11 +197,6 @@ def fitted_poses(rng, poses, settings: ScanSettings, parents=SMPL_PARENTS) -> np
     return fitted.astype(np.float32)
 
 
-def _write_npz_atomic(path: Path, **arrays) -> None:
-    with files.atomic_path(path) as temporary, open(temporary, "wb") as f:
-        np.savez(f, **arrays)
-
-
 def _sequence_stream(seed: int, name: str) -> np.random.Generator:
     index = list(DEFAULT_LENGTHS).index(name)
     return np.random.default_rng([seed, index])
@@ -182,9 +217,15 @@ def generate_sequence(
     formats.write_amass_npz(formats.amass_path(out, SUBJECT, name), poses156, trans, np.zeros(16), GENDER, FPS)
 
     template_faces = np.asarray(model.faces)
+    noise_normal = []
     for frame, surface in enumerate(surfaces):
         scan = topology.place(template_faces, surface)
-        scan = scan + rng.normal(scale=settings.noise_m, size=scan.shape)
+        noise = rng.normal(scale=settings.noise_m, size=scan.shape)
+        corners = surface[template_faces[topology.face_index]]
+        face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        face_normals /= np.maximum(np.linalg.norm(face_normals, axis=1, keepdims=True), 1e-12)
+        noise_normal.append(np.mean(np.abs(np.einsum("sa,sa->s", noise, face_normals))))
+        scan = scan + noise
         blob_v, blob_f = _fragments(rng, surface, cKDTree(surface), settings)
         vertices = np.concatenate([scan, blob_v])
         faces = np.concatenate([topology.faces, blob_f + len(scan)])
@@ -192,24 +233,49 @@ def generate_sequence(
         if progress is not None:
             progress.update(1)
 
-    dynamic = np.linalg.norm(tissue["dynamic"], axis=-1)
+    dynamic = np.abs(tissue["dynamic"])
     moving = dynamic.max(axis=0) > 0.002
     stats = {
         "frames": len(true_poses),
         "dynamic_peak_mm": float(1000 * dynamic.max()),
         "dynamic_rms_mm": float(1000 * np.sqrt(np.mean(dynamic[:, moving] ** 2))) if moving.any() else 0.0,
         "offset_peak_mm": float(1000 * np.linalg.norm(tissue["offsets"], axis=-1).max()),
+        "noise_normal_mm": float(1000 * np.mean(noise_normal)),
     }
-    _write_npz_atomic(
+    files.write_npz(
         out / "truth" / SUBJECT / f"{name}.npz",
-        true_poses=true_poses,
-        fitted_poses=fitted,
-        region_displacement=tissue["region_displacement"],
-        region_names=np.array([r.name for r in default_regions()]),
-        registration=surfaces.astype(np.float32),
-        stats=np.array(json.dumps(stats)),
+        dict(
+            true_poses=true_poses,
+            fitted_poses=fitted,
+            region_displacement=tissue["region_displacement"],
+            region_names=np.array([r.name for r in default_regions()]),
+            static_tissue=tissue["static"],
+            dynamic_tissue=tissue["dynamic"],
+            registration=surfaces.astype(np.float32),
+            stats=np.array(json.dumps(stats)),
+        ),
+        compressed=True,
     )
     return stats
+
+
+def error_budget(model: BodyModel, truth) -> dict:
+    """Where a sequence's scans depart from its fitted body, along the fitted body's normals:
+    truth, a sequence's truth arrays (out/truth/90001/<sequence>.npz). Returns 'fit', 'static',
+    'dynamic' (T,N) signed normal components (m) of the pose-fit error (the true pose's body
+    less the fitted one), the static tissue and the dynamic tissue, each posed by the true
+    pose; the scan noise is per scan vertex, in the sequence's stats ('noise_normal_mm')."""
+    true_poses, fitted = np.asarray(truth["true_poses"]), np.asarray(truth["fitted_poses"])
+    rest_normals = np.asarray(vertex_normals(model.v_template, model.faces))
+    static = np.asarray(truth["static_tissue"])[..., None] * rest_normals
+    dynamic = np.asarray(truth["dynamic_tissue"])[..., None] * rest_normals
+    fitted_body, normals = pose_body(model, fitted)
+    true_body = deform(model, true_poses, np.zeros_like(static))
+    with_static = deform(model, true_poses, static)
+    with_tissue = deform(model, true_poses, static + dynamic)
+    along = lambda a, b: np.einsum("tna,tna->tn", a - b, normals)  # noqa: E731
+    return {"fit": along(true_body, fitted_body), "static": along(with_static, true_body),
+            "dynamic": along(with_tissue, with_static)}
 
 
 def generate_subject(
