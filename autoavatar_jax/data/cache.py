@@ -26,6 +26,7 @@ built for another range is refused (`Cache.check_model`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -37,7 +38,7 @@ from autoavatar_jax.body.io import load_body_model
 from autoavatar_jax.body.model import BodyModel
 from autoavatar_jax.body.uv import UVLayout, load_uv_layout
 from autoavatar_jax.data import formats
-from autoavatar_jax.model.autoavatar import BodyContext, ModelConfig, build_context
+from autoavatar_jax.model.autoavatar import METHODS, BodyContext, ModelConfig, build_context
 
 ARRAY_NAMES = (
     "poses", "heights", "points", "normals",
@@ -78,6 +79,7 @@ class Cache:
         self.manifest = json.loads(manifest.read_text())
         self._arrays: dict[tuple[str, str], np.ndarray] = {}
         self._body: BodyModel | None = None
+        self._contexts: dict[ModelConfig, BodyContext] = {}
 
     def __repr__(self) -> str:
         return f"Cache({str(self.path)!r})"
@@ -168,9 +170,14 @@ class Cache:
             )
 
     def context(self, config: ModelConfig) -> BodyContext:
-        """The BodyContext of the cache's body for a model (`model.autoavatar.build_context`)."""
+        """The BodyContext of the cache's body for a model (`model.autoavatar.build_context`),
+        built once per cache for all methods: it does not depend on the method, and with the
+        body prior building it measures the prior's bias by two root finds."""
         self.check_model(config)
-        return build_context(self.body(), self.uv_layout(), config)
+        key = dataclasses.replace(config, method=METHODS[0])
+        if key not in self._contexts:
+            self._contexts[key] = build_context(self.body(), self.uv_layout(), config)
+        return self._contexts[key]
 
     def registrations(self, names) -> tuple[dict | None, str | None]:
         """The registrations (L,V,3) of sequences `names`, frame-aligned with the cache, read
