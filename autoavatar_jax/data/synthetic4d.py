@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.csgraph
 import trimesh
 from scipy.spatial import cKDTree
 from tqdm import tqdm
@@ -81,20 +83,28 @@ class ScanTopology:
 def uniform_remesh(vertices: np.ndarray, faces: np.ndarray, count: int) -> trimesh.Trimesh:
     """About `count` vertices spread evenly over the surface (V,3), (F,3), as a structured-light
     scanner samples it: the surface is subdivided finely, then its vertices are clustered in
-    cubes of one size and each cluster becomes its centroid (vertex clustering). A template
+    cubes of one size, each connected piece of surface in a cube becoming one vertex at its
+    centroid (vertex clustering that keeps apart what does not touch within a cube). A template
     modelled densely at the face and hands (MakeHuman's) would otherwise hand those parts most
-    of the scan's vertices, and with them most of every per-vertex error. Where parts lie closer
-    than a cube, such as fingers, clusters fuse them; the faces folded over there are turned
-    to the surface's side and those left on an edge with more than two faces, or wound against
-    a neighbour, are dropped, so the scan has small holes there, as a real one does, and stays
+    of the scan's vertices, and with them most of every per-vertex error. Where a cube's pieces
+    still fold over each other (finger tips, creases), the folded faces are turned to the
+    surface's side and those left on an edge with more than two faces, or wound against a
+    neighbour, are dropped, so the scan has small holes there, as a real one does, and stays
     consistently wound."""
     surface = trimesh.Trimesh(vertices, faces, process=False)
     # Clusters of a smooth surface hold about 1.3 cube faces of area each.
     cube = float(np.sqrt(1.3 * surface.area / count))
     fine_v, fine_f = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=cube / 3)
-    _, cluster, members = np.unique(np.floor(fine_v / cube).astype(np.int64), axis=0,
-                                    return_inverse=True, return_counts=True)
-    cluster = cluster.ravel()
+    _, cell = np.unique(np.floor(fine_v / cube).astype(np.int64), axis=0, return_inverse=True)
+    cell = cell.ravel()
+    # A cluster is a connected piece of the surface within one cube, so parts that pass
+    # through the same cube without touching in it (neighbouring fingers, an ear and the
+    # scalp) stay apart.
+    edges = fine_f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    edges = edges[cell[edges[:, 0]] == cell[edges[:, 1]]]
+    within_cube = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(fine_v),) * 2)
+    _, cluster = scipy.sparse.csgraph.connected_components(within_cube, directed=False)
+    members = np.bincount(cluster)
     centroids = np.zeros((len(members), 3))
     np.add.at(centroids, cluster, fine_v)
     centroids /= members[:, None]
