@@ -15,7 +15,14 @@ from autoavatar_jax.body.observers import extremity_mask
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate, soft_vertices
-from autoavatar_jax.data.synthetic4d import ScanSettings, error_budget, fitted_poses, generate_subject, scan_topology
+from autoavatar_jax.data.synthetic4d import (
+    ScanSettings,
+    error_budget,
+    fitted_poses,
+    generate_subject,
+    scan_topology,
+    uniform_remesh,
+)
 
 from helpers import count_writes
 
@@ -120,6 +127,25 @@ def test_scan_vertices_spread_over_the_area_not_the_template_density(small_body)
     assert mesh.is_winding_consistent
     _, _, nearest = trimesh.proximity.closest_point(template, mesh.triangles_center)
     assert np.mean(np.einsum("fa,fa->f", mesh.face_normals, template.face_normals[nearest]) > 0) > 0.99
+
+
+def test_parts_closer_than_a_cube_stay_apart_in_the_scan():
+    """Two spheres 4 mm apart, re-meshed with cubes of 1 cm, the gap in the middle of a row of
+    cubes: every scan face stays on one sphere (clusters that joined the two would bridge the
+    gap, as fused fingers would)."""
+    radius, gap, cube = 0.02, 0.004, 0.01
+    centres = np.array([[cube / 2 - gap / 2 - radius, 0.0, 0.0], [cube / 2 + gap / 2 + radius, 0.0, 0.0]])
+    both = trimesh.util.concatenate(
+        [trimesh.creation.icosphere(subdivisions=3, radius=radius).apply_translation(c) for c in centres])
+    count = 1.3 * both.area / cube**2  # `uniform_remesh`'s cube for this count is `cube`
+    scan = uniform_remesh(both.vertices, both.faces, round(count))
+    assert 0.7 * count < len(scan.vertices) < 1.4 * count
+    side = scan.vertices[:, 0] > cube / 2
+    assert np.all(side[scan.faces] == side[scan.faces[:, :1]])
+    for sphere_side, centre in zip((False, True), centres):
+        on_it = scan.vertices[side == sphere_side]
+        assert len(on_it) > 0.3 * count
+        assert np.abs(np.linalg.norm(on_it - centre, axis=1) - radius).max() < 0.002
 
 
 def test_registrations_are_the_exact_deformed_template(subject, small_body):
