@@ -179,11 +179,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # makes such short runs start from the body and the last surface. From that start the
     # millimetres left are what the loss must see: the surface term is weighted up and the
     # normal term, whose scan normals and prior facets differ by ~0.2 everywhere, down; stage
-    # 2 is over a quarter of the run, at 3e-5: long enough to move (tuned on the training split).
+    # 2 is over a quarter of the run, at 3e-5: long enough to move, on rollouts of 4 steps:
+    # trained on 2-step rollouts, the model's own errors compound (its surface shrank 0.25 mm a
+    # step) and it fell behind its untrained start by step 4 (tuned on the training split).
     "quick": {
         "data": dict(points=4096, frames=180),
         "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True),
-        "train": dict(stage1_steps=250, stage2_steps=100, finetune_learning_rate=3e-5,
+        "train": dict(stage1_steps=250, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
                       loss_weights=dict(surface=50.0, normal=0.1), stage1_points=(1024, 1024, 256),
                       stage2_points=(512, 512, 256), checkpoint_every=50, log_every=10),
         "evaluation": dict(mesh_resolution=128),
