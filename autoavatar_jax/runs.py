@@ -7,13 +7,15 @@
     RUN/checkpoints/     orbax checkpoints of the TrainState, leaves keyed by their names
 
 `RunDir` is the one reader and writer of that layout; `load_run` turns a finished run into an
-`Avatar`.
+`Avatar`. A run's configuration is fixed when it starts: resuming it with another is refused,
+except `extend`, which lets a run go on for more steps.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 
 import jax
@@ -31,7 +33,7 @@ from autoavatar_jax.sharding import is_main_process
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
-# Fields that a resumed run may change: a finished run can be trained for longer.
+# Fields that `RunDir.claim(..., extend=True)` may raise: a run can be trained for longer.
 EXTENDABLE = ("stage1_steps", "stage2_steps")
 
 
@@ -99,6 +101,10 @@ def named_leaves(tree) -> dict:
     return {leaf_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
+class ConfigurationMismatch(ValueError):
+    """A checkpoint of another model than the configuration's."""
+
+
 class Checkpoints:
     """Orbax checkpoints of a TrainState under RUN/checkpoints, leaves keyed by name (atomic:
     orbax finalises a step by renaming its temporary directory). A checkpoint whose keys or
@@ -124,24 +130,47 @@ class Checkpoints:
         self.manager.save(int(state.step), args=ocp.args.StandardSave(named_leaves(state)))
         self.manager.wait_until_finished()
 
-    def restore(self, like: TrainState) -> TrainState:
-        """The latest checkpoint, restored into the structure (and shapes) of `like`."""
-        step = self.manager.latest_step()
-        expected = {k: ocp.utils.to_shape_dtype_struct(v) for k, v in named_leaves(like).items()}
+    def _check(self, step: int, expected: dict) -> None:
         saved = self.manager.item_metadata(step)
         where = f"{self.directory / str(step)}"
         missing, unexpected = sorted(set(expected) - set(saved)), sorted(set(saved) - set(expected))
         if missing or unexpected:
-            raise ValueError(f"{where} does not match the configuration's model: "
-                             + "; ".join([f"key {k} missing" for k in missing[:3]]
-                                         + [f"unexpected key {k}" for k in unexpected[:3]]))
+            raise ConfigurationMismatch(f"{where} does not match the configuration's model: "
+                                        + "; ".join([f"key {k} missing" for k in missing[:3]]
+                                                    + [f"unexpected key {k}" for k in unexpected[:3]]))
         for key, value in expected.items():
             if tuple(saved[key].shape) != tuple(value.shape):
-                raise ValueError(f"{where}: key {key} has shape {tuple(saved[key].shape)}, the configuration's "
-                                 f"model {tuple(value.shape)}")
-        restored = self.manager.restore(step, args=ocp.args.StandardRestore(expected))
-        # `expected` is in the flattening order of `like`.
-        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [restored[k] for k in expected])
+                raise ConfigurationMismatch(f"{where}: key {key} has shape {tuple(saved[key].shape)}, the "
+                                            f"configuration's model {tuple(value.shape)}")
+
+    def restore(self, like: TrainState, drop_damaged: bool = False) -> TrainState:
+        """The newest checkpoint that restores completely, into the structure (and shapes) of
+        `like`. A damaged newer one (a file deleted or cut short) is skipped with a warning
+        naming it and why, and deleted when drop_damaged (a resumed run saves over its steps);
+        ValueError naming the folder when none restores, and at once for a checkpoint of
+        another model."""
+        expected = {k: ocp.utils.to_shape_dtype_struct(v) for k, v in named_leaves(like).items()}
+        skipped = []
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            try:
+                self._check(step, expected)
+                restored = self.manager.restore(step, args=ocp.args.StandardRestore(expected))
+            except ConfigurationMismatch:
+                raise
+            except Exception as error:  # orbax and tensorstore raise many kinds for damaged files
+                reason = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+                skipped.append(step)
+                warnings.warn(f"skipped checkpoint {self.directory / str(step)}: it does not restore ({reason})",
+                              stacklevel=2)
+                continue
+            if drop_damaged:
+                for damaged in skipped:
+                    self.manager.delete(damaged)
+            # `expected` is in the flattening order of `like`.
+            return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [restored[k] for k in expected])
+        raise ValueError(f"no checkpoint in {self.directory} restores"
+                         + (f" (steps {', '.join(map(str, skipped))} are damaged)" if skipped else "")
+                         + "; delete the folder to train the run from the start")
 
     def close(self) -> None:
         self.manager.close()
@@ -152,10 +181,25 @@ def run_record(config: ExperimentConfig, cache: Cache) -> dict:
     return {"config": config.to_json(), "cache": str(cache.path), "body_sha256": cache.body_sha256}
 
 
-def _differences(recorded: dict, record: dict) -> list[str]:
+def _differences(recorded: dict, record: dict, extend: bool, latest_step: int | None) -> list[str]:
+    """Why `record` may not continue the run recorded as `recorded` ([] when it may)."""
     differences = record_differences(recorded.get("config", {}), record["config"], ignore=EXTENDABLE)
     if recorded.get("body_sha256") != record["body_sha256"]:
         differences.append("body model: the run was trained on another body model")
+    old, new = recorded.get("config", {}).get("train", {}), record["config"]["train"]
+    for field in EXTENDABLE:
+        if old.get(field) == new[field]:
+            continue
+        if not extend:
+            differences.append(f"train.{field}: {old.get(field)!r} there, {new[field]!r} now (pass --extend to "
+                               "train the run for more steps)")
+        elif not isinstance(old.get(field), int) or new[field] < old[field]:
+            differences.append(f"train.{field}: {old.get(field)!r} there, {new[field]!r} now (a run can be "
+                               "extended, not shortened)")
+    if (extend and new["stage1_steps"] != old.get("stage1_steps") and latest_step is not None
+            and latest_step > old.get("stage1_steps", 0)):
+        differences.append(f"train.stage1_steps: the run is in stage 2 (step {latest_step}), so stage 1 can no "
+                           "longer be extended")
     return differences
 
 
@@ -180,7 +224,7 @@ class RunDir:
         if not self.config_path.is_file():
             raise FileNotFoundError(f"{self.config_path} not found: {self.path} is not a training run "
                                     "(python -m autoavatar_jax.train)")
-        return json.loads(self.config_path.read_text())
+        return files.read_json(self.config_path)
 
     def config(self) -> ExperimentConfig:
         """The ExperimentConfig the run was trained with: what a run is, known before the slow
@@ -190,18 +234,19 @@ class RunDir:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{self.config_path}: not a configuration this version can read ({error})") from error
 
-    def claim(self, record: dict, resume: bool) -> None:
-        """Makes the directory this run's: refuses another configuration's run, and a run that
-        exists unless resume; writes config.json."""
+    def claim(self, record: dict, resume: bool, extend: bool = False) -> None:
+        """Makes the directory this run's: refuses another configuration's run (extend lets
+        the step counts grow), and a run that exists unless resume; writes config.json. The
+        caller holds the directory (`files.owned_directory`)."""
         if not self.exists():
             if (self.path / CHECKPOINTS).exists():
                 raise ValueError(f"{self.path} holds checkpoints but no {CONFIG}; use another --out")
         else:
-            differences = _differences(self.record(), record)
-            if differences:
-                raise ValueError(f"{self.path} belongs to another configuration: " + "; ".join(differences))
             if not resume:
                 raise ValueError(f"{self.path} already holds a run; pass --resume to continue it or use another --out")
+            differences = _differences(self.record(), record, extend, self.latest_step())
+            if differences:
+                raise ValueError(f"{self.path} holds a run of another configuration: " + "; ".join(differences))
         if is_main_process():
             files.write_json(self.config_path, record)
 
@@ -213,16 +258,14 @@ class RunDir:
             return checkpoints.latest_step()
 
     def rewind_metrics(self, step: int) -> None:
-        """Drops logged steps after `step`: they are recomputed on resume, never repeated."""
+        """Drops logged steps after `step`: they are recomputed on resume, never repeated (and
+        a line torn by a kill, with a warning)."""
         if self.metrics_path.exists() and is_main_process():
-            kept = [line for line in self.metrics_path.read_text().splitlines()
-                    if line and json.loads(line)["step"] <= step]
-            files.write_text(self.metrics_path, "".join(line + "\n" for line in kept))
+            kept = [entry for entry in files.read_json_lines(self.metrics_path) if entry["step"] <= step]
+            files.write_text(self.metrics_path, "".join(json.dumps(entry) + "\n" for entry in kept))
 
     def metrics(self) -> list[dict]:
-        if not self.metrics_path.exists():
-            return []
-        return [json.loads(line) for line in self.metrics_path.read_text().splitlines() if line]
+        return files.read_json_lines(self.metrics_path)
 
 
 def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, ExperimentConfig]:
@@ -236,12 +279,14 @@ def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, Experi
         raise ValueError(f"{run.path} was trained on another body model than {cache.path}'s")
     context = cache.context(config.model)
     with run.checkpoints() as checkpoints:
-        step = checkpoints.latest_step()
-        if step is None or (finished and step != config.train.total_steps):
-            raise ValueError(f"{run.path} holds no finished training: its last checkpoint is at step {step} of "
-                             f"{config.train.total_steps}; continue it with --resume")
+        if checkpoints.latest_step() is None:
+            raise ValueError(f"{run.path} holds no checkpoint yet: its training has not reached its first one; "
+                             "continue it with --resume")
         # Only shapes are needed to restore into: no initialisation is compiled.
         state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, context)))
+    if finished and int(state.step) != config.train.total_steps:
+        raise ValueError(f"{run.path} holds no finished training: its newest checkpoint that restores is at step "
+                         f"{int(state.step)} of {config.train.total_steps}; continue it with --resume")
     return Avatar(state.params, context, config.model), config
 
 

@@ -2,19 +2,22 @@
 with ground-truth height histories, stage 2 on rollouts that re-encode their own predictions.
 
 python -m autoavatar_jax.train --cache CACHE --out RUN --preset quick|paper
-    --method ours|pose|pose_dpose|pose_tcn [--stage1-steps N] [--stage2-steps M] [--resume]
-    [--differentiable-rollout] [--tensorboard] [--batch B] [--devices D]
-    [--distributed [--coordinator HOST:PORT --num-processes N --process-id I]]
+    --method ours|pose|pose_dpose|pose_tcn [--stage1-steps N] [--stage2-steps M]
+    [--checkpoint-every K] [--resume [--extend]] [--differentiable-rollout] [--tensorboard]
+    [--batch B] [--devices D] [--distributed [--coordinator HOST:PORT --num-processes N --process-id I]]
 
 The run directory's layout is `runs`': the whole configuration, metrics.jsonl (and TensorBoard
 events when tensorboardX is installed), and orbax checkpoints written atomically every
---checkpoint-every steps and at the end. --resume continues from the last checkpoint with its
-step, optimiser state and random stream.
+--checkpoint-every steps and at the end. One process at a time owns a run directory.
+--resume continues from the newest checkpoint that restores (skipping a damaged one) with its
+step, optimiser state and random stream, under the configuration the run started with;
+--resume --extend with larger --stage1-steps / --stage2-steps trains a run for longer.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import sys
@@ -27,6 +30,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
+from autoavatar_jax import files
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, get_config
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import DeviceCache, PointCounts, load_device_cache, sample_window, with_rollout
@@ -177,12 +181,16 @@ def load_training_data(cache, config: ExperimentConfig) -> TrainingData:
 
 def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_progress: bool = True,
           data: TrainingData | None = None, max_steps: int | None = None,
-          tensorboard: bool | None = None, devices: int | None = None) -> TrainState:
+          tensorboard: bool | None = None, devices: int | None = None, extend: bool = False) -> TrainState:
     """Trains (or resumes) a run of config on a cache (a `Cache` or its directory); returns the
-    final state. `max_steps` stops this call after that many steps (checkpointing where it
-    stops), for time-sliced training; tensorboard as for `runs.MetricsLog`. The batch is split
-    over the first `devices` devices (default: every visible one, `sharding.data_mesh`); a
-    batch they do not divide is refused before anything runs."""
+    final state. The process owns run_dir throughout (`files.owned_directory`; another one is
+    refused). A resumed run keeps its configuration; extend lets its step counts grow
+    (`RunDir.claim`). `max_steps` stops this call after that many steps (checkpointing where
+    it stops), for time-sliced training; tensorboard as for `runs.MetricsLog`. The batch is
+    split over the first `devices` devices (default: every visible one, `sharding.data_mesh`);
+    a batch they do not divide is refused before anything runs."""
+    if extend and not resume:
+        raise ValueError("extend continues an existing run: pass it with resume")
     mesh = data_mesh(devices)
     check_batch(config.train.batch, mesh)
     data = load_training_data(cache, config) if data is None else data
@@ -192,12 +200,21 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
                          f"{config.model.pose_frames - 1} and {config.train.rollout}: "
                          "use load_training_data(cache, config)")
     run = RunDir(run_dir)
-    run.claim(run_record(config, data.cache), resume)
+    # Processes of one distributed run share the directory; the first one owns it.
+    owner = files.owned_directory(run.path) if is_main_process() else contextlib.nullcontext()
+    with owner:
+        return _train_run(run, config, data, resume, extend, mesh, max_steps, show_progress, tensorboard)
+
+
+def _train_run(run: RunDir, config: ExperimentConfig, data: TrainingData, resume: bool, extend: bool, mesh: Mesh,
+               max_steps: int | None, show_progress: bool, tensorboard: bool | None) -> TrainState:
+    run.claim(run_record(config, data.cache), resume, extend)
     train_config = config.train
     with run.checkpoints() as checkpoints:
         if resume and checkpoints.latest_step() is not None:
             # Restored into shapes only: no initialisation is compiled or run.
-            state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, data.context)))
+            state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, data.context)),
+                                        drop_damaged=is_main_process())
         else:
             state = init_state(config, data.context)
         run.rewind_metrics(int(state.step))
@@ -261,7 +278,11 @@ def main(argv=None) -> int:
                         help="back-propagate through the height encoding of the rollout")
     parser.add_argument("--tensorboard", action="store_true", default=None,
                         help="write TensorBoard events (default: when tensorboardX is installed)")
+    parser.add_argument("--checkpoint-every", type=int, default=None,
+                        help="steps between checkpoints (quick: 25, about half a minute of stage 2 on a CPU)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--extend", action="store_true",
+                        help="with --resume: train the run for more steps (larger --stage1-steps / --stage2-steps)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     keep_freed_host_memory()
@@ -272,13 +293,15 @@ def main(argv=None) -> int:
             args.preset, method=args.method, uv_resolution=args.uv_resolution,
             train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps, seed=args.seed, batch=args.batch,
                        learning_rate=args.learning_rate, finetune_learning_rate=args.finetune_learning_rate,
-                       loss_weights=None if args.surface_weight is None else LossWeights(surface=args.surface_weight),
+                       checkpoint_every=args.checkpoint_every,
+                       loss_weights=None if args.surface_weight is None else dataclasses.replace(
+                           get_config(args.preset).train.loss_weights, surface=args.surface_weight),
                        differentiable_rollout=args.differentiable_rollout or None),
         )
         state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet,
-                      tensorboard=args.tensorboard, devices=args.devices)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
+                      tensorboard=args.tensorboard, devices=args.devices, extend=args.extend)
+    except (ValueError, OSError) as error:
+        print(f"error: {files.describe_error(error)}", file=sys.stderr)
         return 2
     print(f"trained {config.model.method} to step {int(state.step)} ({int(state.nonfinite)} non-finite steps skipped)")
     return 0

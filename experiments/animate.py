@@ -464,8 +464,8 @@ def main(argv=None) -> int:
         sources = {"run": str(args.run.absolute()), "pose_run": None if pose_run is None else str(pose_run.absolute())}
         record = animate(avatar, motion, out, baseline, settings, args.fps, show_progress=not args.quiet,
                          sources=sources)
-    except (ValueError, FileNotFoundError, KeyError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (ValueError, OSError, KeyError) as error:
+        print(f"error: {files.describe_error(error)}", file=sys.stderr)
         return 2
     print(f"animated {record['frames']} frames with {record['method']} in {record['seconds']} s: {out} "
           f"({len(record['empty_frames'])} without a surface)")

@@ -20,7 +20,6 @@ DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped o
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import time
@@ -98,8 +97,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         return run(args)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (ValueError, OSError) as error:
+        print(f"error: {files.describe_error(error)}", file=sys.stderr)
         return 2
 
 
@@ -171,7 +170,7 @@ def _claim(out: Path, record: dict, force: bool) -> None:
     which deletes what was made with it."""
     path = out / "experiment.json"
     if path.exists():
-        differences = record_differences(json.loads(path.read_text()), record)
+        differences = record_differences(files.read_json(path), record)
         if differences and not force:
             raise ValueError(f"{out} holds an experiment with another configuration ({'; '.join(differences)}); "
                              "pass --force to start over there, or choose another --out")
@@ -192,11 +191,16 @@ def run(args) -> int:
     if args.data_root is not None:
         formats.list_sequences(args.data_root, subject)
     out = args.out or Path("runs") / f"dfaust-{subject}"
+    with files.owned_directory(out):
+        return _run_owned(args, out, methods, subject, config)
+
+
+def _run_owned(args, out: Path, methods: list[str], subject: str, config: ExperimentConfig) -> int:
     record = _record(args, subject, config)
     _claim(out, record, args.force)
     show = not args.quiet
     timings_path = out / "timings.json"
-    timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+    timings = files.read_json(timings_path) if timings_path.exists() else {}
 
     def timed(stage: str, started: float, skipped_if_done: bool = False) -> None:
         # Data and preprocessing check their own outputs and return at once when they exist:
@@ -259,7 +263,7 @@ def run(args) -> int:
     results = {name: {} for name in report.SETS}
     rows = {**report.UNTRAINED_NAMES, **{m: report.row_name(m, config.model.body_prior) for m in methods}}
     for method, row in rows.items():
-        scores = json.loads((out / "eval" / f"{method}.json").read_text())
+        scores = files.read_json(out / "eval" / f"{method}.json")
         for name in report.SETS:
             results[name][row] = scores[name]
     _render(cache, out, methods, evaluation, config.model.body_prior)

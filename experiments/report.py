@@ -183,8 +183,8 @@ def save_meshes(path: Path, meshes: list[MeshRecord]) -> None:
 
 def load_meshes(path: Path) -> dict[tuple, MeshRecord]:
     """The meshes `save_meshes` wrote, keyed by MeshRecord.key."""
-    with np.load(path) as data:
-        records = json.loads(str(data["records"]))
-        meshes = [MeshRecord(split, sequence, int(start), int(step), data[f"vertices_{i}"], data[f"faces_{i}"])
-                  for i, (split, sequence, start, step) in enumerate(records)]
+    data = files.load_npz(path)
+    records = json.loads(str(data["records"]))
+    meshes = [MeshRecord(split, sequence, int(start), int(step), data[f"vertices_{i}"], data[f"faces_{i}"])
+              for i, (split, sequence, start, step) in enumerate(records)]
     return {mesh.key: mesh for mesh in meshes}

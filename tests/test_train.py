@@ -2,12 +2,15 @@ import dataclasses
 import json
 import shutil
 import struct
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from autoavatar_jax import files
 from autoavatar_jax import train as train_module
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, get_config
 from autoavatar_jax.data.cache import Cache
@@ -179,7 +182,7 @@ def test_steps_trace_once_and_resume_reproduces_the_run(tmp_path, tiny_cache, da
     # Killed right after the checkpoint at step 2: the step-3 checkpoint never made it.
     part = tmp_path / "part"
     train(tiny_cache, part, TINY, show_progress=False, data=data, max_steps=2)
-    with pytest.raises(ValueError, match="last checkpoint is at step 2 of 5"):
+    with pytest.raises(ValueError, match="checkpoint that restores is at step 2 of 5"):
         load_run(part)
     assert load_run(part, finished=False)[1] == TINY
     train(tiny_cache, part, TINY, resume=True, show_progress=False, data=data, max_steps=1)
@@ -312,7 +315,9 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
     assert train_module.main(argv) == 0
     config = seen["config"]
     assert isinstance(config, ExperimentConfig) and config.preset == "quick"
-    assert config.train.loss_weights == dataclasses.replace(LossWeights(), surface=7.5)
+    # --surface-weight replaces the preset's surface weight, keeping its other weights.
+    quick_weights = get_config("quick").train.loss_weights
+    assert config.train.loss_weights == dataclasses.replace(quick_weights, surface=7.5) != LossWeights(surface=7.5)
     assert config.model.method == "pose"
     assert (config.train.learning_rate, config.train.finetune_learning_rate) == (3e-4, 2e-6)
     assert (config.train.stage1_steps, config.train.seed, config.model.uv_resolution) == (5, 3, 32)
@@ -320,7 +325,7 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
     # Everything not given is the preset's.
     assert config == get_config("quick", model=dict(method="pose", uv_resolution=32), train=dict(
         stage1_steps=5, seed=3, learning_rate=3e-4, finetune_learning_rate=2e-6, differentiable_rollout=True,
-        loss_weights=LossWeights(surface=7.5), batch=2))
+        loss_weights=dataclasses.replace(quick_weights, surface=7.5), batch=2))
     assert seen["devices"] == 1
     assert (seen["cache"], seen["out"]) == (tmp_path, tmp_path / "run")
     assert not seen["resume"] and not seen["show_progress"]
@@ -331,8 +336,15 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
                               "--resume", "--preset", "paper"]) == 0
     assert seen["tensorboard"] is True and seen["resume"] and seen["show_progress"] and seen["devices"] is None
     assert seen["config"] == get_config("paper")
+    assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--checkpoint-every", "7",
+                              "--resume", "--extend"]) == 0
+    assert seen["config"].train.checkpoint_every == 7 and seen["extend"]
     assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "snarf"]) == 2
     assert "error: unknown method 'snarf'" in capsys.readouterr().err
+    for flag, value in (("--stage1-steps", "-5"), ("--stage2-steps", "-1"), ("--checkpoint-every", "0"),
+                        ("--batch", "0")):
+        assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), flag, value]) == 2
+        assert f"must be >= {0 if 'steps' in flag else 1}, got {value}" in capsys.readouterr().err
 
 
 def test_non_finite_steps_are_skipped(data):
@@ -476,3 +488,109 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
     surface_of = jax.jit(lambda p: window_loss(p, context, window, config.model, config.train, 1)[1]["surface"])
     trained, without_features = float(surface_of(state.params)), float(surface_of(silenced))
     assert without_features > 3.0 * trained, (trained, without_features)
+
+
+HOLD_DIRECTORY = """
+import sys, time
+from autoavatar_jax import files
+with files.owned_directory(sys.argv[1]):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_run_directory_has_one_owner_at_a_time(tmp_path, tiny_cache, data):
+    """Another live process holding the run directory is refused, naming it and the holder's
+    pid; once the holder is killed (SIGKILL, no cleanup) the OS has released the lock."""
+    run = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_DIRECTORY, str(run)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(files.DirectoryBusy, match=rf"{run} is in use by process {holder.pid}"):
+            train(tiny_cache, run, TINY, show_progress=False, data=data, max_steps=1)
+        assert not (run / "config.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    train(tiny_cache, run, TINY, show_progress=False, data=data, max_steps=1, tensorboard=False)
+    assert RunDir(run).latest_step() == 1
+    # Released at the end of the call: the same process may go on.
+    train(tiny_cache, run, TINY, resume=True, show_progress=False, data=data, max_steps=1, tensorboard=False)
+    assert RunDir(run).latest_step() == 2
+
+
+def damage(checkpoint, how: str) -> None:
+    """Truncates every array chunk of an orbax checkpoint folder, or deletes its item."""
+    if how == "delete":
+        shutil.rmtree(checkpoint / "default")
+        return
+    chunks = [p for p in (checkpoint / "default").rglob("*") if p.is_file() and p.parent.name == "d"]
+    assert chunks
+    for chunk in chunks:
+        chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 3])
+
+
+# Orbax's event loop reports the futures of a failed restore as it closes; nothing is lost.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.parametrize("how", ["truncate", "delete"])
+def test_a_damaged_checkpoint_falls_back_to_the_one_before(tmp_path, tiny_cache, data, whole_run, how):
+    """With the newest checkpoint cut short (or its item deleted), load_run and --resume take
+    the one before, saying which they skipped; the resumed run ends where the whole run did.
+    With none left that restores, the error names the folder."""
+    whole, final, _ = whole_run
+    run = tmp_path / "run"
+    shutil.copytree(whole, run)
+    damage(run / "checkpoints" / "5", how)
+    skipped = pytest.warns(UserWarning, match=r"skipped checkpoint .*checkpoints/5: it does not restore")
+    with skipped, pytest.raises(ValueError, match="checkpoint that restores is at step 4 of 5; continue it with"):
+        load_run(run)
+    with pytest.warns(UserWarning, match="skipped checkpoint"):
+        avatar, _ = load_run(run, finished=False)
+    with pytest.warns(UserWarning, match="skipped checkpoint"):
+        resumed = train(tiny_cache, run, TINY, resume=True, show_progress=False, data=data, tensorboard=False)
+    assert int(resumed.step) == 5
+    for a, b in zip(jax.tree_util.tree_leaves(resumed.params), jax.tree_util.tree_leaves(final.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    assert [m["step"] for m in read_metrics(run)] == [1, 2, 3, 4, 5]
+    load_run(run)  # the damaged step was written again
+
+    for step in (4, 5):
+        damage(run / "checkpoints" / str(step), how)
+    none_left = pytest.raises(ValueError, match=rf"no checkpoint in {run / 'checkpoints'} restores")
+    with pytest.warns(UserWarning), none_left:
+        load_run(run, finished=False)
+
+
+def test_a_resumed_run_keeps_its_configuration_unless_extended(tmp_path, tiny_cache, data, whole_run):
+    """--resume with other step counts is refused, naming them; --extend may raise them (stage 1
+    only before stage 2 began), never lower them. A torn last metrics line is dropped with a
+    warning; a truncated config.json is an error naming it."""
+    whole, _, _ = whole_run
+    run = tmp_path / "run"
+    shutil.copytree(whole, run)
+    longer = with_train(TINY, stage2_steps=3)
+    with pytest.raises(ValueError, match=r"train.stage2_steps: 2 there, 3 now \(pass --extend"):
+        train(tiny_cache, run, longer, resume=True, show_progress=False, data=data)
+    with pytest.raises(ValueError, match="extended, not shortened"):
+        train(tiny_cache, run, with_train(TINY, stage2_steps=1), resume=True, extend=True, show_progress=False,
+              data=data)
+    with pytest.raises(ValueError, match="in stage 2 \\(step 5\\), so stage 1 can no longer be extended"):
+        train(tiny_cache, run, with_train(TINY, stage1_steps=4), resume=True, extend=True, show_progress=False,
+              data=data)
+    assert RunDir(run).config() == TINY
+    with pytest.raises(ValueError, match="extend continues an existing run"):
+        train(tiny_cache, tmp_path / "new", TINY, extend=True, show_progress=False, data=data)
+
+    with (run / "metrics.jsonl").open("a") as log:
+        log.write('{"step": 6, "loss": 0.1')
+    with pytest.warns(UserWarning, match=r"metrics.jsonl: dropped its last line, cut short"):
+        state = train(tiny_cache, run, longer, resume=True, extend=True, show_progress=False, data=data,
+                      tensorboard=False)
+    assert int(state.step) == 6 and RunDir(run).config() == longer
+    assert [m["step"] for m in read_metrics(run)] == [1, 2, 3, 4, 5, 6]
+    assert load_run(run)[1] == longer
+
+    text = (run / "config.json").read_text()
+    (run / "config.json").write_text(text[: len(text) // 2])
+    with pytest.raises(ValueError, match=rf"{run / 'config.json'} is not valid JSON"):
+        load_run(run)

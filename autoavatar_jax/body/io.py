@@ -64,13 +64,9 @@ def _read_pickle(path: str) -> dict:
 
 def _read_npz(path: str) -> dict:
     try:
-        npz = np.load(path, allow_pickle=False)
-        if not isinstance(npz, np.lib.npyio.NpzFile):
-            raise ValueError("it holds a single array, not a zip archive of named arrays")
-        with npz:
-            return {key: npz[key] for key in npz.files if key in _REQUIRED_KEYS + _OPTIONAL_KEYS}
-    except (ValueError, OSError) as e:
-        raise ValueError(f"{path}: cannot read the body model as .npz: {e}") from e
+        return files.load_npz(path, _REQUIRED_KEYS + _OPTIONAL_KEYS)
+    except ValueError as e:
+        raise ValueError(f"cannot read the body model: {e}") from e
 
 
 def _to_numpy(value, key: str, path: str) -> np.ndarray:

@@ -186,13 +186,13 @@ def load_uv_layout(path, num_vertices=None, *, uv_range=None) -> UVLayout:
     if path.suffix.lower() == ".obj":
         _, _, layout = load_obj_uv(path)
     elif path.suffix.lower() == ".npz":
-        with np.load(path) as data:
-            missing = [k for k in ("verts_uv", "faces_uv", "v2uv") if k not in data]
-            if missing:
-                raise ValueError(f"{path}: missing arrays {missing} (need verts_uv, faces_uv, v2uv)")
-            layout = make_uv_layout(
-                data["verts_uv"], data["faces_uv"], data["v2uv"], uv_range=uv_range, source=str(path)
-            )
+        data = files.load_npz(path, ("verts_uv", "faces_uv", "v2uv"))
+        missing = [k for k in ("verts_uv", "faces_uv", "v2uv") if k not in data]
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing} (need verts_uv, faces_uv, v2uv)")
+        layout = make_uv_layout(
+            data["verts_uv"], data["faces_uv"], data["v2uv"], uv_range=uv_range, source=str(path)
+        )
     else:
         raise ValueError(f"{path}: unknown UV layout format {path.suffix!r}; expected .obj or .npz")
     if num_vertices is not None and layout.num_vertices != num_vertices:

@@ -28,12 +28,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
+from autoavatar_jax import files
 from autoavatar_jax.body.io import load_body_model
 from autoavatar_jax.body.model import BodyModel
 from autoavatar_jax.body.uv import UVLayout, load_uv_layout
@@ -57,6 +57,19 @@ def array_path(cache, name: str, array: str) -> str:
     return os.path.join(os.fspath(cache), name, f"{array}.npy")
 
 
+def expected_shapes(num_frames: int, num_vertices: int, num_points: int) -> dict:
+    """The shapes of a sequence's fixed-size arrays (the scan arrays' lengths are their
+    offsets' last entries)."""
+    return {
+        "poses": (num_frames, 75),
+        "heights": (num_frames, num_vertices),
+        "points": (num_frames, num_points, 3),
+        "normals": (num_frames, num_points, 3),
+        "scan_vertex_offsets": (num_frames + 1,),
+        "scan_face_offsets": (num_frames + 1,),
+    }
+
+
 def body_digest(model: BodyModel) -> str:
     """sha256 of a body's template vertices (N,3) float32 and faces (F,3) int32 bytes: what
     caches and runs record as the identity of the body they were made for."""
@@ -66,7 +79,9 @@ def body_digest(model: BodyModel) -> str:
 
 
 class Cache:
-    """A finished preprocessing cache. FileNotFoundError when `path` holds none."""
+    """A finished preprocessing cache. FileNotFoundError when `path` holds none; ValueError,
+    naming the file, when its manifest or an array is damaged or of another shape than the
+    manifest's (every array's header is checked on opening)."""
 
     def __init__(self, path):
         self.path = Path(path).absolute()
@@ -76,10 +91,25 @@ class Cache:
                 f"{manifest} not found: {self.path} is not a finished preprocessing cache; run "
                 "python -m autoavatar_jax.data.prepare (it resumes an interrupted run)"
             )
-        self.manifest = json.loads(manifest.read_text())
+        self.manifest = files.read_json(manifest)
         self._arrays: dict[tuple[str, str], np.ndarray] = {}
         self._body: BodyModel | None = None
         self._contexts: dict[ModelConfig, BodyContext] = {}
+        try:
+            num_vertices = int(self.manifest["body_model"]["num_vertices"])
+            num_points = int(self.manifest["settings"]["points"])
+            frames = {name: int(record["frames"]) for name, record in self.sequences.items()}
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{manifest} lacks a field a cache's manifest has ({error})") from error
+        for name, num_frames in frames.items():
+            shapes = expected_shapes(num_frames, num_vertices, num_points)
+            for array in ARRAY_NAMES:
+                self._arrays[name, array] = files.load_npy(array_path(self.path, name, array), "r", shapes.get(array))
+            for array, offsets in (("scan_vertices", "scan_vertex_offsets"), ("scan_faces", "scan_face_offsets")):
+                expected = (int(self._arrays[name, offsets][-1]), 3)
+                if self._arrays[name, array].shape != expected:
+                    raise ValueError(f"{array_path(self.path, name, array)} holds an array of shape "
+                                     f"{self._arrays[name, array].shape}, its offsets say {expected}")
 
     def __repr__(self) -> str:
         return f"Cache({str(self.path)!r})"
@@ -120,11 +150,9 @@ class Cache:
         return [(sequence, int(a), int(b)) for sequence, a, b in splits[name]]
 
     def array(self, name: str, array: str) -> np.ndarray:
-        """One array of a sequence (`ARRAY_NAMES`), memory-mapped read-only, opened once."""
+        """One array of a sequence (`ARRAY_NAMES`), memory-mapped read-only."""
         if name not in self.sequences:
             raise KeyError(f"no sequence '{name}' in {self.path}; it has {', '.join(self.sequences)}")
-        if (name, array) not in self._arrays:
-            self._arrays[name, array] = np.load(array_path(self.path, name, array), mmap_mode="r")
         return self._arrays[name, array]
 
     def arrays(self, name: str) -> dict[str, np.ndarray]:

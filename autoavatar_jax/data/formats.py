@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-import zipfile
 from collections.abc import Iterable, Mapping
 from typing import NamedTuple
 
@@ -162,13 +161,9 @@ def _read_npz(path, required: tuple[str, ...], optional: tuple[str, ...], what: 
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{what} not found: {path}")
     try:
-        npz = np.load(path, allow_pickle=False)
-        if not isinstance(npz, np.lib.npyio.NpzFile):
-            raise ValueError("it holds a single array, not an archive of named arrays")
-        with npz:
-            arrays = {key: npz[key] for key in npz.files if key in required + optional}
-    except (ValueError, OSError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path}: cannot read the {what} as .npz: {e}") from e
+        arrays = files.load_npz(path, required + optional)
+    except ValueError as e:
+        raise ValueError(f"cannot read the {what}: {e}") from e
     for key in required:
         if key not in arrays:
             raise ValueError(

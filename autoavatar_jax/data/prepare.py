@@ -28,9 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import json
 import os
-import re
 import shutil
 import sys
 import time
@@ -59,6 +57,7 @@ from autoavatar_jax.data.cache import (
     UV_LAYOUT,
     array_path,
     body_digest,
+    expected_shapes,
 )
 
 
@@ -83,7 +82,6 @@ class ScanSettings:
 
 # The betas AMASS stores per subject.
 AMASS_BETAS = 16
-_TEMP = re.compile(r"^\..+\.tmp$")
 
 
 # --- body ------------------------------------------------------------------------------------
@@ -305,19 +303,6 @@ def _write_json(path, record) -> None:
     files.write_json(path, record, indent=1)
 
 
-def _read_json(path):
-    with open(path) as f:
-        return json.load(f)
-
-
-def _remove_temporaries(folder) -> None:
-    """Deletes the temporary files a killed run left in `folder`."""
-    if os.path.isdir(folder):
-        for name in os.listdir(folder):
-            if _TEMP.match(name):
-                os.remove(os.path.join(folder, name))
-
-
 def _identity(subject, data_root, settings: ScanSettings, body: SubjectBody) -> dict:
     return {
         "subject": subject,
@@ -349,7 +334,7 @@ def _delete_cache(out: str) -> None:
         path = os.path.join(out, name)
         if os.path.isdir(path):
             shutil.rmtree(path)
-        elif name not in records:
+        elif name not in records and name != files.LOCK:
             os.remove(path)
     for name in records:
         if os.path.isfile(os.path.join(out, name)):
@@ -362,7 +347,7 @@ def _claim(out: str, identity: dict, force: bool) -> None:
     records = [os.path.join(out, n) for n in (MANIFEST, SETTINGS)]
     records = [p for p in records if os.path.isfile(p)]
     if os.path.isdir(out) and not records:
-        others = [n for n in os.listdir(out) if not _TEMP.match(n)]
+        others = [n for n in os.listdir(out) if not files.is_temporary(n) and n != files.LOCK]
         if others:
             raise ValueError(
                 f"{out} is not empty and holds no {SETTINGS} or {MANIFEST}, so it is not a "
@@ -372,7 +357,7 @@ def _claim(out: str, identity: dict, force: bool) -> None:
         _delete_cache(out)
         records = []
     for path in records:
-        difference = _difference(_read_json(path), identity)
+        difference = _difference(files.read_json(path), identity)
         if difference:
             raise ValueError(
                 f"{out} was prepared with other settings ({os.path.basename(path)}): "
@@ -380,7 +365,7 @@ def _claim(out: str, identity: dict, force: bool) -> None:
                 "choose another --out"
             )
     os.makedirs(out, exist_ok=True)
-    _remove_temporaries(out)
+    files.remove_temporaries(out)
     if not os.path.isfile(os.path.join(out, SETTINGS)):
         _write_json(os.path.join(out, SETTINGS), identity)
 
@@ -395,32 +380,20 @@ def _sequence_record(sequence: formats.Sequence, identity: dict) -> dict:
     }
 
 
-def _expected_shapes(num_frames, num_vertices, num_points) -> dict:
-    return {
-        "poses": (num_frames, 75),
-        "heights": (num_frames, num_vertices),
-        "points": (num_frames, num_points, 3),
-        "normals": (num_frames, num_points, 3),
-        "scan_vertex_offsets": (num_frames + 1,),
-        "scan_face_offsets": (num_frames + 1,),
-    }
-
-
 def _finished_stats(cache, sequence, record, num_vertices) -> dict | None:
     """The stats of a sequence whose arrays are all there and were made for `record`, else
     None."""
     marker = os.path.join(cache, sequence.name, SEQUENCE_MARKER)
     if not os.path.isfile(marker):
         return None
-    written = _read_json(marker)
+    written = files.read_json(marker)
     if any(written.get(key) != value for key, value in record.items()):
         return None
-    shapes = _expected_shapes(sequence.num_frames, num_vertices, record["settings"]["points"])
+    shapes = expected_shapes(sequence.num_frames, num_vertices, record["settings"]["points"])
     for array in ARRAY_NAMES:
-        path = array_path(cache, sequence.name, array)
-        if not os.path.isfile(path):
-            return None
-        if array in shapes and np.load(path, mmap_mode="r").shape != shapes[array]:
+        try:
+            files.load_npy(array_path(cache, sequence.name, array), "r", shapes.get(array))
+        except (FileNotFoundError, ValueError):
             return None
     return written["stats"]
 
@@ -428,8 +401,7 @@ def _finished_stats(cache, sequence, record, num_vertices) -> dict | None:
 def _assemble(frames_dir, num_frames, poses) -> dict[str, np.ndarray]:
     frames = []
     for t in range(num_frames):
-        with np.load(os.path.join(frames_dir, f"{t:06d}.npz")) as f:
-            frames.append({key: f[key] for key in f.files})
+        frames.append(files.load_npz(os.path.join(frames_dir, f"{t:06d}.npz")))
     counts = {key: [len(f[key]) for f in frames] for key in ("scan_vertices", "scan_faces")}
     return {
         "poses": poses,
@@ -459,8 +431,8 @@ def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, set
     """Computes the missing frames of one sequence, then writes its arrays and marker."""
     folder = os.path.join(cache, sequence.name)
     frames_dir = os.path.join(folder, FRAMES_DIR)
-    _remove_temporaries(folder)
-    _remove_temporaries(frames_dir)
+    files.remove_temporaries(folder)
+    files.remove_temporaries(frames_dir)
     if not _frames_reusable(frames_dir, record["frame_numbers"]):
         if os.path.isdir(frames_dir):
             shutil.rmtree(frames_dir)
@@ -492,7 +464,7 @@ def _frames_reusable(frames_dir, frame_numbers) -> bool:
     without it (e.g. from a deletion cut short) are of unknown origin.
     """
     path = os.path.join(frames_dir, FRAME_NUMBERS)
-    return os.path.isfile(path) and _read_json(path) == frame_numbers
+    return os.path.isfile(path) and files.read_json(path) == frame_numbers
 
 
 def _done_frames(cache, sequence) -> int:
@@ -572,6 +544,13 @@ def prepare_cache(
     body = load_subject_body(data_root, subject)
     settings = ScanSettings.of(config)
     identity = _identity(subject, data_root, settings, body)
+    with files.owned_directory(out):
+        return _prepare_owned(data_root, subject, out, sequences, split, split_like, body, settings, identity,
+                              show_progress, force)
+
+
+def _prepare_owned(data_root, subject, out, sequences, split, split_like, body, settings, identity, show_progress,
+                   force) -> dict:
     _claim(out, identity, force)
     _copy_body(data_root, out, body)
 
@@ -621,7 +600,7 @@ def prepare_cache(
     path = os.path.join(out, MANIFEST)
     if os.path.isfile(path):
         # A cache that was complete already keeps its manifest (and when it was made).
-        recorded = _read_json(path)
+        recorded = files.read_json(path)
         if all(recorded.get(k) == v for k, v in manifest.items() if k not in ("seconds_this_run", "versions")):
             return recorded
     _write_json(path, manifest)
@@ -650,8 +629,8 @@ def main(argv=None) -> int:
             split_like=args.split_like,
             show_progress=not args.quiet, force=args.force,
         )  # fmt: skip
-    except (ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (ValueError, OSError) as error:
+        print(f"error: {files.describe_error(error)}", file=sys.stderr)
         return 2
     for name, info in manifest["sequences"].items():
         s = info["stats"]

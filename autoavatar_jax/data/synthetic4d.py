@@ -17,7 +17,8 @@ Written under DIR:
   truth/90001/<sequence>.npz, truth/90001/summary.json                    (generator truth)
 
 Deterministic for a seed; each sequence draws from its own stream, so any subset of
-sequences is generated identically. A finished sequence is skipped on re-run.
+sequences is generated identically. A finished sequence is skipped on re-run; one made with
+other settings is made again, and one not asked for is deleted.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -294,12 +296,23 @@ def generate_subject(
     show_progress: bool = True,
 ) -> dict:
     """Generates (or completes) the synthetic subject under `out`; returns the summary that
-    is also written to out/truth/90001/summary.json. `body` defaults to synthetic_body()."""
+    is also written to out/truth/90001/summary.json. `body` defaults to synthetic_body().
+    A sequence made with other settings (or cut short by a kill) is made again from an empty
+    scan folder and a sequence not asked for is deleted, so nothing of an earlier run with
+    other settings is left behind; the process owns `out` throughout (`files.owned_directory`)."""
     out = Path(out)
     names = list(formats.DFAUST_SEQUENCES) if sequences is None else list(sequences)
     unknown = [n for n in names if n not in formats.DFAUST_SEQUENCES]
     if unknown:
         raise ValueError(f"unknown DFaust sequences {unknown}; valid: {', '.join(formats.DFAUST_SEQUENCES)}")
+    if frames is not None and (isinstance(frames, bool) or frames < 1):
+        raise ValueError(f"frames must be a positive number of frames per sequence (or None for full length), "
+                         f"got {frames}")
+    with files.owned_directory(out):
+        return _generate_owned(out, seed, frames, names, body, settings, show_progress)
+
+
+def _generate_owned(out: Path, seed, frames, names, body, settings: ScanSettings, show_progress: bool) -> dict:
     started = time.perf_counter()
     model, layout = synthetic_body() if body is None else body
     smpl_dir = out / "SMPL"
@@ -312,12 +325,22 @@ def generate_subject(
     # Round-tripped through JSON so that it compares equal to the record read back from disk.
     settings_record = json.loads(json.dumps({"seed": seed, "frames": frames, "num_vertices": model.num_vertices,
                                              "scan": dataclasses.asdict(settings)}))
+    for folder in (out, smpl_dir, truth_dir, out / "animation", Path(formats.shape_path(out, SUBJECT)).parent):
+        files.remove_temporaries(folder)
+    # The data root holds exactly the sequences asked for: preprocessing reads every one there.
+    for name in set(formats.DFAUST_SEQUENCES) - set(names):
+        shutil.rmtree(formats.scan_dir(out, SUBJECT, name), ignore_errors=True)
+        for leftover in (Path(formats.amass_path(out, SUBJECT, name)), truth_dir / f"{name}.npz",
+                         truth_dir / f"{name}.json"):
+            leftover.unlink(missing_ok=True)
     todo = [n for n in names if not _finished(truth_dir, n, settings_record)]
     topology = scan_topology(model, settings.vertices) if todo else None
     lengths = {n: min(frames, DEFAULT_LENGTHS[n]) if frames else DEFAULT_LENGTHS[n] for n in todo}
     with tqdm(total=sum(lengths.values()), desc="synthetic scans", unit="scan", disable=not show_progress) as bar:
         for name in todo:
             bar.set_postfix_str(name)
+            (truth_dir / f"{name}.json").unlink(missing_ok=True)
+            shutil.rmtree(formats.scan_dir(out, SUBJECT, name), ignore_errors=True)
             generate_sequence(out, name, model, topology, seed, frames, settings, bar)
             files.write_json(truth_dir / f"{name}.json", settings_record, indent=None)
 
@@ -329,9 +352,9 @@ def generate_subject(
 
     stats, registrations = {}, {}
     for name in names:
-        with np.load(truth_dir / f"{name}.npz") as truth:
-            stats[name] = json.loads(str(truth["stats"]))
-            registrations[f"{SUBJECT}_{name}"] = np.transpose(truth["registration"], (1, 2, 0))
+        truth = files.load_npz(truth_dir / f"{name}.npz")
+        stats[name] = json.loads(str(truth["stats"]))
+        registrations[f"{SUBJECT}_{name}"] = np.transpose(truth["registration"], (1, 2, 0))
     formats.write_registrations(formats.registrations_path(out, GENDER), registrations, np.asarray(model.faces))
     summary = {"subject": SUBJECT, "gender": GENDER, **settings_record, "sequences": stats,
                "seconds": round(time.perf_counter() - started, 2)}
@@ -343,7 +366,10 @@ def _finished(truth_dir: Path, name: str, settings_record: dict) -> bool:
     marker = truth_dir / f"{name}.json"
     if not (marker.exists() and (truth_dir / f"{name}.npz").exists()):
         return False
-    return json.loads(marker.read_text()) == settings_record
+    try:
+        return files.read_json(marker) == settings_record
+    except ValueError:
+        return False
 
 
 def main(argv=None) -> int:
@@ -351,7 +377,7 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="data root to write")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--frames", type=int, default=None, help="cap every sequence at N frames")
+    parser.add_argument("--frames", type=int, default=None, help="cap every sequence at N >= 1 frames")
     parser.add_argument("--sequences", type=str, default=None, help="comma-separated subset of the 14 DFaust motions")
     parser.add_argument("--num-vertices", type=int, default=6890, choices=BUILT_IN_SIZES,
                         help="the built-in body's vertex count")
@@ -360,8 +386,8 @@ def main(argv=None) -> int:
     try:
         body = synthetic_body(args.num_vertices)
         summary = generate_subject(args.out, seed=args.seed, frames=args.frames, sequences=sequences, body=body)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
+    except (ValueError, OSError) as error:
+        print(f"error: {files.describe_error(error)}", file=sys.stderr)
         return 2
     for name, s in summary["sequences"].items():
         print(f"{name:22s} {s['frames']:4d} frames  soft tissue peak {s['dynamic_peak_mm']:5.1f} mm  "
