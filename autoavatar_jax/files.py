@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 LOCK = ".lock"
-_TEMPORARY = re.compile(r"^\..+\.[0-9a-f]{32}\.tmp$")
+_TEMPORARY = re.compile(r"^\..+\.tmp$")
 
 
 @contextlib.contextmanager

@@ -267,6 +267,14 @@ def test_bad_scans_raise(tmp_path):
     with pytest.raises(ValueError, match=r"with_nan\.ply: .*NaN"):
         read_scan(with_nan)
 
+    past_the_end = tmp_path / "past_the_end.ply"
+    past_the_end.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                            "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                            "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    with pytest.raises(ValueError, match=r"past_the_end\.ply: the scan's faces index vertices outside \[0, 3\): "
+                                         "from 0 to 7"):
+        read_scan(past_the_end)
+
     empty = tmp_path / "empty.ply"
     empty.write_bytes(b"")
     with pytest.raises(ValueError, match=r"empty\.ply: the scan file is empty"):

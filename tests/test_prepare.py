@@ -61,7 +61,7 @@ def files_under(folder):
 def test_cache_layout_and_shapes(subject):
     _, cache, body, _ = subject
     n = body.model.num_vertices
-    expected = ["manifest.json", "settings.json", "body/model.npz", "body/uv.npz"] + [
+    expected = [".lock", "manifest.json", "settings.json", "body/model.npz", "body/uv.npz"] + [
         f"{name}/{f}"
         for name in SEQUENCES
         for f in [f"{a}.npy" for a in prepare.ARRAY_NAMES] + ["sequence.json"]
@@ -564,3 +564,37 @@ def test_reader_errors(subject):
         opened.scan("jumping_jacks", -1)
     with pytest.raises(ValueError, match=r"no split 'test'; it has .*extrapolation"):
         opened.split("test")
+
+
+def test_damaged_cache_files_are_named_and_remade(subject, tmp_path):
+    """A cut-short manifest or array, or an array of another shape than the manifest's, is an
+    error naming the file when the cache is opened (before any training writes its run); the
+    next preprocessing run makes the damaged sequence again."""
+    root, cache, _, arrays = subject
+    copy = tmp_path / "cache"
+    shutil.copytree(cache, copy)
+    manifest = copy / "manifest.json"
+    text = manifest.read_text()
+    manifest.write_text(text[: len(text) // 2])
+    with pytest.raises(ValueError, match=rf"{manifest} is not valid JSON"):
+        Cache(copy)
+    manifest.write_text(text)
+
+    heights = copy / "jumping_jacks" / "heights.npy"
+    whole = heights.read_bytes()
+    heights.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ValueError, match=rf"{heights} is not a readable .npy array .*cut short"):
+        Cache(copy)
+    np.save(heights, arrays["jumping_jacks"]["heights"][:, :-1])
+    expected = arrays["jumping_jacks"]["heights"].shape
+    with pytest.raises(ValueError, match=re.escape(f"{heights} holds an array of shape "
+                                                   f"{(expected[0], expected[1] - 1)}, expected {expected}")):
+        Cache(copy)
+    from autoavatar_jax import train as train_module
+
+    run = tmp_path / "run"
+    assert train_module.main(["--cache", str(copy), "--out", str(run), "--quiet"]) == 2
+    assert not run.exists()
+
+    prepare.prepare_cache(root, SUBJECT, copy, show_progress=False)
+    np.testing.assert_array_equal(Cache(copy).array("jumping_jacks", "heights"), arrays["jumping_jacks"]["heights"])

@@ -6,6 +6,7 @@ subject's body model (betas baked in) and UV layout are copied into it, so train
 evaluation and animation need only the cache directory. Layout (plain .npy files, so they can
 be memory-mapped):
 
+    CACHE/.lock                    held by the process preparing the cache (`files.owned_directory`)
     CACHE/settings.json            what the cache is for, written first (refuses a mismatch)
     CACHE/manifest.json            written last: its existence means the cache is complete
     CACHE/body/model.npz           the subject's body model (`body.io.save_body_model`)

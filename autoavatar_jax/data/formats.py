@@ -321,7 +321,8 @@ def read_scan(path) -> tuple[np.ndarray, np.ndarray]:
     reordered -> (vertices (V,3) float64, faces (F,3) int64).
 
     Raises FileNotFoundError for a missing file, ValueError naming the file for an empty or
-    unreadable file, a mesh without faces (e.g. a point cloud) or NaN/infinite vertices.
+    unreadable file, a mesh without faces (e.g. a point cloud), faces that index past the
+    vertices, or NaN/infinite vertices.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -339,9 +340,13 @@ def read_scan(path) -> tuple[np.ndarray, np.ndarray]:
             "triangle meshes, not point clouds"
         )
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(f"{path}: the scan's faces index vertices outside [0, {len(vertices)}): "
+                         f"from {faces.min()} to {faces.max()}")
     if not np.all(np.isfinite(vertices)):
         raise ValueError(f"{path}: the scan has NaN or infinite vertex coordinates")
-    return vertices, np.asarray(mesh.faces, dtype=np.int64)
+    return vertices, faces
 
 
 def write_scan(path, vertices, faces) -> None:

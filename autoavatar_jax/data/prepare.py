@@ -341,18 +341,23 @@ def _delete_cache(out: str) -> None:
             os.remove(os.path.join(out, name))
 
 
-def _claim(out: str, identity: dict, force: bool) -> None:
-    """Makes `out` this run's cache: refuses one made for other settings unless force (which
-    deletes it), refuses a non-empty folder that is not a cache, writes settings.json."""
-    records = [os.path.join(out, n) for n in (MANIFEST, SETTINGS)]
-    records = [p for p in records if os.path.isfile(p)]
-    if os.path.isdir(out) and not records:
+def _refuse_foreign(out: str) -> None:
+    """Refuses a non-empty folder that is not a cache."""
+    if os.path.isdir(out) and not any(os.path.isfile(os.path.join(out, n)) for n in (MANIFEST, SETTINGS)):
         others = [n for n in os.listdir(out) if not files.is_temporary(n) and n != files.LOCK]
         if others:
             raise ValueError(
                 f"{out} is not empty and holds no {SETTINGS} or {MANIFEST}, so it is not a "
                 f"preprocessing cache ({', '.join(sorted(others)[:5])}, ...); pick another --out"
             )
+
+
+def _claim(out: str, identity: dict, force: bool) -> None:
+    """Makes `out` this run's cache: refuses one made for other settings unless force (which
+    deletes it), refuses a non-empty folder that is not a cache, writes settings.json."""
+    _refuse_foreign(out)
+    records = [os.path.join(out, n) for n in (MANIFEST, SETTINGS)]
+    records = [p for p in records if os.path.isfile(p)]
     if force and records:
         _delete_cache(out)
         records = []
@@ -544,6 +549,8 @@ def prepare_cache(
     body = load_subject_body(data_root, subject)
     settings = ScanSettings.of(config)
     identity = _identity(subject, data_root, settings, body)
+    # Checked before the lock file is made too, so a folder that is not a cache is left as it was.
+    _refuse_foreign(out)
     with files.owned_directory(out):
         return _prepare_owned(data_root, subject, out, sequences, split, split_like, body, settings, identity,
                               show_progress, force)
