@@ -262,7 +262,41 @@ def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):
     assert "missing folder" in error and "DFaust_67" in error
     assert dfaust.main(["--points", "64,64", "--out", str(tmp_path / "e")]) == 2
     assert "--points takes three positive counts" in capsys.readouterr().err
-    assert not any((tmp_path / name).exists() for name in "abde")
+    # Counts are checked with the configuration, before any data is made.
+    for flag, value, expected in (("--stage2-steps", "-3", "train.stage2_steps must be >= 0, got -3"),
+                                  ("--frames", "0", "data.frames must be a positive number of frames"),
+                                  ("--batch", "0", "train.batch must be >= 1, got 0"),
+                                  ("--start-every", "0", "evaluation.every")):
+        assert dfaust.main([flag, value, "--out", str(tmp_path / "f")]) == 2
+        assert expected in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in "abdef")
+
+
+def test_an_unwritable_out_is_one_line_naming_it(tmp_path, tiny_subject, tiny_cache, tiny_experiment,
+                                                   experiment_args, capsys):
+    """Every command given an --out it cannot create says so in one line naming the path, with
+    exit status 2 (here a path under a regular file; a read-only file system reads the same)."""
+    from autoavatar_jax import train
+    from autoavatar_jax.data import prepare, synthetic4d
+    from experiments import animate
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    out = blocker / "out"
+    commands = {
+        "synthetic4d": lambda: synthetic4d.main(["--out", str(out), "--frames", "2", "--sequences", "hips"]),
+        "prepare": lambda: prepare.main(["--data-root", str(tiny_subject), "--subject", "90001", "--out", str(out),
+                                         "--quiet"]),
+        "train": lambda: train.main(["--cache", str(tiny_cache), "--out", str(out), "--uv-resolution", "16",
+                                     "--quiet"]),
+        "dfaust": lambda: dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args]),
+        "animate": lambda: animate.main(["--run", str(tiny_experiment / "train" / "ours"), "--motion",
+                                         "synthetic:dance", "--frames", "5", "--out", str(out), "--quiet"]),
+    }
+    for name, command in commands.items():
+        assert command() == 2, name
+        error = capsys.readouterr().err.strip()
+        assert error.startswith("error: ") and "\n" not in error and str(blocker) in error, (name, error)
 
 
 def test_evaluation_bookkeeping_of_the_settings():

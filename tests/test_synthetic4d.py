@@ -15,6 +15,7 @@ from autoavatar_jax.body.observers import extremity_mask
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate, soft_vertices
+from autoavatar_jax.data import synthetic4d
 from autoavatar_jax.data.synthetic4d import (
     ScanSettings,
     error_budget,
@@ -234,6 +235,30 @@ def test_deterministic_and_resumable(tmp_path, small_body, subject, monkeypatch)
     assert (other / scan).read_bytes() != (root / scan).read_bytes()
     settings = json.loads((again / "truth" / "90001" / "hips.json").read_text())
     assert settings["seed"] == 0 and settings["frames"] == FRAMES
+
+
+def test_a_re_run_with_other_settings_leaves_nothing_of_the_earlier_one(tmp_path, small_body, capsys):
+    """Fewer frames leave no later scans behind, a sequence not asked for any more goes, and
+    the temporaries of a killed run are deleted; a frame count below 1 is refused."""
+    root = tmp_path / "data"
+    generate_subject(root, frames=6, sequences=["hips"], body=small_body, show_progress=False)
+    orphans = [root / ".registrations_m.hdf5.0123456789abcdef0123456789abcdef.tmp",
+               root / "truth" / "90001" / ".hips.npz.0123456789abcdef0123456789abcdef.tmp"]
+    for orphan in orphans:
+        orphan.write_bytes(b"cut short")
+    generate_subject(root, frames=4, sequences=["hips"], body=small_body, show_progress=False)
+    assert sorted(p.name for p in (root / "scans" / "90001" / "hips").iterdir()) == [
+        f"hips.{t:06d}.ply" for t in range(4)]
+    assert not any(orphan.exists() for orphan in orphans)
+    generate_subject(root, frames=4, sequences=["knees"], body=small_body, show_progress=False)
+    assert [p.name for p in (root / "scans" / "90001").iterdir()] == ["knees"]
+    assert formats.list_sequences(root, "90001") == ["knees"]
+    assert not (root / "truth" / "90001" / "hips.npz").exists()
+    for frames in (0, -1):
+        with pytest.raises(ValueError, match=f"frames must be a positive number of frames .*got {frames}"):
+            generate_subject(root, frames=frames, sequences=["knees"], body=small_body, show_progress=False)
+    assert synthetic4d.main(["--out", str(root), "--frames", "0", "--sequences", "knees"]) == 2
+    assert "error: frames must be a positive number" in capsys.readouterr().err
 
 
 def test_motions_and_bad_names(small_body):
