@@ -21,9 +21,12 @@ Three parts:
   exact surface: what is left is the scans' own error). A learned model's headroom lies
   between them.
 
-`targets` checks the headroom the default run needs: in the soft regions the dynamic tissue is
+`targets` checks the headroom the default run needs, in the soft regions: the dynamic tissue is
 at least twice the fit error; Hold at step 1 is at least 1.5 times the Dynamics oracle; Body is
-at least twice the Dynamics oracle at every step.
+at least twice the Dynamics oracle at every step. Over all vertices the exact surface is no
+oracle for the scans: where the scanner fuses or sags (finger gaps, finger tips, the cut
+holes' rims) the scans differ from it the same way in every frame, so the held scan heights
+beat it there; those ratios are reported as `ratios_all_vertices`, not as targets.
 """
 
 from __future__ import annotations
@@ -154,20 +157,26 @@ def oracle_table(cache: Cache, data_root: Path, steps: tuple, every: int) -> dic
     return tables
 
 
-def targets(budget: dict, oracles: dict) -> dict:
-    soft = budget["overall"]["soft"]
-    checks = {"dynamic_over_fit_in_soft_regions": soft["dynamic"] / soft["fit"]}
+def _oracle_ratios(oracles: dict, where: str) -> dict:
+    ratios = {}
     for split, table in oracles.items():
         if not table.get("starts"):
             continue
-        errors = table["all"]
+        errors = table[where]
         exact = np.asarray(errors["Dynamics oracle"])
-        checks[f"{split}_hold_over_dynamics_oracle_at_step_1"] = errors["Hold"][0] / exact[0]
-        checks[f"{split}_body_over_dynamics_oracle_min"] = float(np.min(np.asarray(errors["Body"]) / exact))
+        ratios[f"{split}_hold_over_dynamics_oracle_at_step_1"] = errors["Hold"][0] / exact[0]
+        ratios[f"{split}_body_over_dynamics_oracle_min"] = float(np.min(np.asarray(errors["Body"]) / exact))
+    return ratios
+
+
+def targets(budget: dict, oracles: dict) -> dict:
+    soft = budget["overall"]["soft"]
+    checks = {"dynamic_over_fit_in_soft_regions": soft["dynamic"] / soft["fit"], **_oracle_ratios(oracles, "soft")}
     met = (checks["dynamic_over_fit_in_soft_regions"] >= 2.0
            and all(v >= 1.5 for k, v in checks.items() if "hold" in k)
            and all(v >= 2.0 for k, v in checks.items() if "body" in k))
-    return {"ratios": {k: round(float(v), 2) for k, v in checks.items()}, "met": bool(met)}
+    return {"ratios": {k: round(float(v), 2) for k, v in checks.items()}, "met": bool(met),
+            "ratios_all_vertices": {k: round(float(v), 2) for k, v in _oracle_ratios(oracles, "all").items()}}
 
 
 def markdown(report: dict, steps: tuple) -> str:
@@ -181,8 +190,10 @@ def markdown(report: dict, steps: tuple) -> str:
         lines += ["", f"## Height error of the untrained predictions, {split} ({table.get('starts', 0)} starts, mm)",
                   "", "| prediction | " + " | ".join(str(s) for s in steps) + " |",
                   "|---|" + "---|" * len(steps)]
-        for prediction, errors in table.get("all", {}).items():
-            lines.append(f"| {prediction} | " + " | ".join(f"{e:.2f}" for e in errors) + " |")
+        for where in ("all", "soft"):
+            for prediction, errors in table.get(where, {}).items():
+                label = prediction if where == "all" else f"{prediction} (soft regions)"
+                lines.append(f"| {label} | " + " | ".join(f"{e:.2f}" for e in errors) + " |")
     return "\n".join(lines) + "\n"
 
 
