@@ -152,7 +152,9 @@ def test_training_data_per_stage(tiny_cache, data):
     assert second.heights is first.heights and second.points is first.points
     assert first.heights.shape[1] == data.context.body.num_vertices
     starts, longer = np.asarray(first.window_starts), np.asarray(second.window_starts)
-    assert set(longer) < set(starts) and len(starts) - len(longer) == len(first.ranges)
+    # Each range loses its last rollout - 1 stage-1 starts (all of them when it is shorter).
+    lost = sum(min(TINY.train.rollout - 1, max(0, stop - start - first.history)) for _, start, stop in first.ranges)
+    assert set(longer) < set(starts) and len(starts) - len(longer) == lost > 0
     again = load_training_data(Cache(tiny_cache), TINY)
     np.testing.assert_array_equal(again.stages[2].window_starts, second.window_starts)
 
