@@ -58,10 +58,11 @@ def fake_sequence(seq_id, frames, rng):
 
 def write_cache(root, sequences=SEQUENCES, split=SPLIT, corrupt=None):
     rng = np.random.default_rng(0)
-    # Only "split" and "sequences" are read; the rest is there as in a real manifest.
+    # The fields a Cache checks its arrays against, as in a real manifest.
     manifest = {
         "subject": "90001",
         "settings": {"h_min": -0.02, "h_max": 0.08, "points": P},
+        "body_model": {"num_vertices": N},
         "sequences": {name: {"frames": frames} for name, (_, frames) in sequences.items()},
         "split": split,
     }
@@ -72,7 +73,10 @@ def write_cache(root, sequences=SEQUENCES, split=SPLIT, corrupt=None):
             arrays["heights"] = arrays["heights"][:-1]
         for key, array in arrays.items():
             np.save(root / name / f"{key}.npy", array)
-        np.save(root / name / "scan_vertices.npy", np.zeros((frames, 5, 3), np.float32))
+        np.save(root / name / "scan_vertices.npy", np.zeros((5 * frames, 3), np.float32))
+        np.save(root / name / "scan_vertex_offsets.npy", 5 * np.arange(frames + 1, dtype=np.int64))
+        np.save(root / name / "scan_faces.npy", np.zeros((0, 3), np.int32))
+        np.save(root / name / "scan_face_offsets.npy", np.zeros(frames + 1, np.int64))
     (root / "manifest.json").write_text(json.dumps(manifest))
     return root
 
@@ -181,7 +185,7 @@ def test_load_errors(cache_dir, tmp_path):
     with pytest.raises(ValueError, match="rollout must be a positive integer"):
         load_device_cache(cache_dir, "train", rollout=0)
     broken = write_cache(tmp_path / "broken", corrupt="seq_b")
-    with pytest.raises(ValueError, match="'seq_b'.*manifest 12, poses 12, heights 11"):
+    with pytest.raises(ValueError, match=r"seq_b/heights\.npy holds an array of shape \(11, 50\), expected \(12, 50\)"):
         load_device_cache(broken, "train")
     stray = write_cache(tmp_path / "stray", split={"train": [["seq_a", 0, 10], ["seq_z", 0, 5]]})
     with pytest.raises(ValueError, match="split 'train' of .*: sequence 'seq_z' is not in the manifest"):

@@ -12,10 +12,9 @@ from autoavatar_jax import files
 from autoavatar_jax.body.io import load_body_model
 from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.body.observers import extremity_mask
-from autoavatar_jax.data import formats
+from autoavatar_jax.data import formats, synthetic4d
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate, soft_vertices
-from autoavatar_jax.data import synthetic4d
 from autoavatar_jax.data.synthetic4d import (
     ScanSettings,
     error_budget,
