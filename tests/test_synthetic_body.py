@@ -51,7 +51,9 @@ def test_a_man_in_smpls_rest_pose_y_up_facing_z(synthetic):
     arm = joints[J["left_elbow"]] - joints[J["left_shoulder"]]
     forearm = joints[J["left_wrist"]] - joints[J["left_elbow"]]
     assert np.degrees(np.arctan2(-arm[1], arm[0])) == pytest.approx(5.0, abs=1.0)
-    assert np.degrees(np.arccos(arm @ forearm / np.linalg.norm(arm) / np.linalg.norm(forearm))) < 1.0
+    # atan2 of sine and cosine: the arccos of a float32 cosine rounds past 1 for straight elbows.
+    arm, forearm = arm.astype(np.float64), forearm.astype(np.float64)
+    assert np.degrees(np.arctan2(np.linalg.norm(np.cross(arm, forearm)), arm @ forearm)) < 1.0
     # Legs slightly apart: the ankles wider than the hips.
     assert joints[J["left_ankle"], 0] > joints[J["left_hip"], 0] > 0.05
     # Left-right symmetric, as MakeHuman's base mesh is.
