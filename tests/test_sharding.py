@@ -45,12 +45,14 @@ SCRIPT = textwrap.dedent("""
         out[f"finite_{count}"] = bool(metrics["finite"])
         out[f"param_devices_{count}"] = sorted({tuple(sorted(d.id for d in leaf.sharding.device_set))
                                                for leaf in jax.tree.leaves(state)})
-    differences = np.concatenate([np.abs(np.asarray(a) - np.asarray(b)).ravel() for a, b in
-                                  zip(jax.tree.leaves(states[1]), jax.tree.leaves(states[2]))])
+    def absolute_differences(a, b):
+        return np.concatenate([np.abs(np.asarray(x) - np.asarray(y)).ravel()
+                               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))])
+
+    differences = absolute_differences(states[1], states[2])
     out["max_update_difference"] = float(differences.max())
     out["update_difference_p999"] = float(np.percentile(differences, 99.9))
-    out["max_update"] = max(jax.tree.leaves(jax.tree.map(
-        lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()), states[1], initial.params)))
+    out["max_update"] = float(absolute_differences(states[1], initial.params).max())
     try:
         train_step(get_config("quick", method="pose", batch=3), 1, data_mesh(2))
     except ValueError as error:
