@@ -182,9 +182,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # 2 is over a quarter of the run, at 3e-5: long enough to move, on rollouts of 4 steps:
     # trained on 2-step rollouts, the model's own errors compound (its surface shrank 0.25 mm a
     # step) and it fell behind its untrained start by step 4 (tuned on the training split).
+    # The pose derivatives are read as per-second rates (x60 at 60 fps): at their own scale,
+    # ~1e-3 a frame, 350 steps left Pose+dPose within 1e-3 mm of Pose; as rates it is 4-6 %
+    # below Pose at steps 1, 2 and 4 (training split), while a 10x learning rate made every
+    # step worse.
     "quick": {
         "data": dict(points=4096, frames=180),
-        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True),
+        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True, derivative_scale=60.0),
         "train": dict(stage1_steps=250, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
                       loss_weights=dict(surface=50.0, normal=0.1), stage1_points=(1024, 1024, 256),
                       stage2_points=(512, 512, 256), checkpoint_every=25, log_every=10),

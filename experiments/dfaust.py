@@ -261,12 +261,12 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     started = time.perf_counter()
     print(f"[5/{NUM_STAGES}] report", flush=True)
     results = {name: {} for name in report.SETS}
-    rows = {**report.UNTRAINED_NAMES, **{m: report.row_name(m, config.model.body_prior) for m in methods}}
+    rows = {**report.UNTRAINED_NAMES, **{m: report.row_name(config.with_method(m).model) for m in methods}}
     for method, row in rows.items():
         scores = files.read_json(out / "eval" / f"{method}.json")
         for name in report.SETS:
             results[name][row] = scores[name]
-    _render(cache, out, methods, evaluation, config.model.body_prior)
+    _render(cache, out, methods, evaluation, config)
     timed("report", started)
     report_settings = {"subject": subject, "preset": config.preset, "data_root": record["data_root"],
                        "evaluation": record["config"]["evaluation"], "config": record["config"], "methods": methods,
@@ -348,7 +348,7 @@ def _gif_sequence(cache: Cache) -> str:
     return cache.split("extrapolation")[0][0]
 
 
-def _render(cache: Cache, out: Path, methods, evaluation, body_prior: bool) -> None:
+def _render(cache: Cache, out: Path, methods, evaluation, config: ExperimentConfig) -> None:
     """renders/<set>_<sequence>_frame<t>_step<s>.png for the first start's reported steps, and
     renders/rollout_<method>.gif."""
     body = cache.body()
@@ -368,7 +368,7 @@ def _render(cache: Cache, out: Path, methods, evaluation, body_prior: bool) -> N
         if step not in shown_steps:
             continue
         t = start + step - 1
-        predictions = {report.row_name(m, body_prior): (meshes[m][key].vertices, meshes[m][key].faces)
+        predictions = {report.row_name(config.with_method(m).model): (meshes[m][key].vertices, meshes[m][key].faces)
                        for m in methods if key in meshes[m]}
         report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{step:02d}.png", cache.scan(name, t),
                                  predictions, fitted(name, t), f"{name} frame {t}, rollout step {step}")

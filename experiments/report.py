@@ -11,7 +11,7 @@ import numpy as np
 
 from autoavatar_jax import files
 from autoavatar_jax.metrics import closest_distances
-from autoavatar_jax.model.autoavatar import PAPER_NAMES
+from autoavatar_jax.model.autoavatar import PAPER_NAMES, ModelConfig
 from autoavatar_jax.render import (
     camera_for,
     error_colors,
@@ -25,17 +25,22 @@ from autoavatar_jax.render import (
 SETS = ("interpolation", "extrapolation")
 METRICS = ("scan_to_pred_mm", "volume_change_mse")
 UNTRAINED_NAMES = {"body": "Body (untrained)", "hold": "Hold (untrained)"}
-TABLE_ORDER = ("Body (untrained)", "Hold (untrained)", "Pose", "Pose (body prior)", "PoseTCN", "PoseTCN (body prior)",
-               "Pose+dPose", "Pose+dPose (body prior)", "Ours", "Ours (hold prior)")
+# Rows in the paper's order, the untrained ones first.
+METHOD_ORDER = ("Body", "Hold", "Pose", "PoseTCN", "Pose+dPose", "Ours")
 
 
-def row_name(method: str, body_prior: bool) -> str:
-    """A method's row in the tables: the paper's name, with the quick body prior (an addition
-    to the paper) named where it is on: the last surface held for 'ours', the body for the
-    baselines."""
-    if not body_prior:
-        return PAPER_NAMES[method]
-    return f"{PAPER_NAMES[method]} ({'hold' if method == 'ours' else 'body'} prior)"
+def row_name(model: ModelConfig) -> str:
+    """A trained model's row in the tables: the paper's name, with each addition to the paper
+    that is on named in brackets: the quick body prior (the last surface held for 'ours', the
+    body for the baselines) and the pose derivatives' scale where the method reads them."""
+    additions = []
+    if model.body_prior:
+        additions.append(f"{'hold' if model.method == 'ours' else 'body'} prior")
+    if model.derivative_scale != 1.0 and model.method in ("ours", "pose_dpose"):
+        additions.append(f"dPose x{model.derivative_scale:g}")
+    name = PAPER_NAMES[model.method]
+    return f"{name} ({', '.join(additions)})" if additions else name
+
 
 # Table 1 of the paper (DFaust, 50002 and 50004): mean scan-to-prediction distance (mm) and
 # volume-change MSE after 1..30 rollout steps.
@@ -66,8 +71,12 @@ TITLES = {"scan_to_pred_mm": "Scan-to-prediction distance (mm, lower is better)"
           "volume_change_mse": "Mean squared error of volume change (lower is better)"}
 
 
-def _ordered(methods) -> list[str]:
-    return sorted(methods, key=lambda m: TABLE_ORDER.index(m) if m in TABLE_ORDER else len(TABLE_ORDER))
+def _ordered(rows) -> list[str]:
+    def key(row):
+        base = row.split(" (")[0]
+        return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), row)
+
+    return sorted(rows, key=key)
 
 
 def _cell(value, metric: str) -> str:

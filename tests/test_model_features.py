@@ -74,6 +74,25 @@ def test_localised_features_follow_the_one_ring():
     np.testing.assert_allclose(derivative[0, 92:], derivative[1, 92:])  # root part unlocalised
 
 
+def test_the_derivative_scale_multiplies_what_moves_and_keeps_the_real_parts():
+    rng = np.random.default_rng(3)
+    w = rng.dirichlet(np.ones(24), size=5).astype(np.float32)
+    association = jnp.asarray(joint_association(SMPL_PARENTS))
+    previous = rng.normal(scale=0.3, size=(2, 75)).astype(np.float32)
+    current = previous + rng.normal(scale=0.01, size=(2, 75)).astype(np.float32)
+    paper = np.asarray(F.derivative_features(previous, current, jnp.asarray(w), association))
+    scaled = np.asarray(F.derivative_features(previous, current, jnp.asarray(w), association, scale=60.0))
+    influence = w @ np.asarray(association)
+    real = np.arange(0, 92, 4)
+    # The localised real parts are each joint's influence times a quaternion's w, near 1.
+    np.testing.assert_allclose(scaled[..., real], paper[..., real], rtol=1e-6)
+    assert np.all(paper[..., real] <= influence[None] + 1e-6) and np.all(paper[..., real] >= 0.99 * influence[None])
+    motion = np.setdiff1d(np.arange(98), real)
+    np.testing.assert_allclose(scaled[..., motion], 60.0 * paper[..., motion], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(paper[..., 92:95], np.broadcast_to((current - previous)[:, None, :3], (2, 5, 3)),
+                               rtol=1e-5)
+
+
 def test_height_features_and_log_compression():
     history = jnp.array([[0.0, 0.01], [0.002, 0.01], [0.001, 0.03]])
     feats = np.asarray(F.height_features(history))

@@ -57,7 +57,13 @@ class ModelConfig:
     order from the first step. Blended tangent planes sit outside a convex surface, so the
     offsets are calibrated by the prior's own rest-pose heights (`BodyContext.prior_bias`):
     re-encoding the untrained prediction gives back the heights it was offset by. An addition
-    to the paper that makes short CPU runs converge; off reproduces the paper's model exactly."""
+    to the paper that makes short CPU runs converge; off reproduces the paper's model exactly.
+
+    derivative_scale multiplies the pose derivatives' motion parts (`features.derivative_features`):
+    at 60 fps a frame's relative rotations are ~1e-3, tens of times smaller than the pose
+    features, so a short run's weights cannot grow enough to read them; the frame rate makes
+    them per-second rates of the pose features' size. Another addition (1, the paper's, is
+    the default)."""
 
     method: str = "ours"
     uv_resolution: int = 256
@@ -71,6 +77,7 @@ class ModelConfig:
     h_max: float = 0.08
     body_prior: bool = False
     prior_width: float = 0.02
+    derivative_scale: float = 1.0
     # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
     # float32 resolution: a looser tolerance and capped iterations keep rollouts cheap.
     height_atol: float = 1e-5
@@ -217,7 +224,8 @@ class AutoAvatar(nn.Module):
         else:
             maps = [self.pose_compressor(to_uv(raster, F.pose_features(poses[-1], weights, association)))]
             if c.method != "pose":
-                derivatives = F.derivative_features(poses[:-1], poses[1:], weights, association)
+                derivatives = F.derivative_features(poses[:-1], poses[1:], weights, association,
+                                                    c.derivative_scale)
                 maps += list(self.derivative_compressor(to_uv(raster, derivatives)))
             if c.uses_heights:
                 maps.insert(0, to_uv(raster, F.height_features(heights)))

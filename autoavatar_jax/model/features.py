@@ -53,9 +53,13 @@ def pose_features(poses, lbs_weights, association):
     return localize(quaternions(poses), lbs_weights, association)
 
 
-def derivative_features(previous, current, lbs_weights, association):
-    """Localised pose derivative with the root's appended: (...,75) x 2 -> (...,N,98)."""
+def derivative_features(previous, current, lbs_weights, association, scale: float = 1.0):
+    """Localised pose derivative with the root's appended: (...,75) x 2 -> (...,N,98). scale
+    multiplies what changes with the motion's speed (the relative quaternions' vector parts and
+    the root's derivative; their real parts stay near 1); 1 is the paper's."""
     relative, root = pose_derivative(previous, current)
+    relative = jnp.concatenate([relative[..., :1], scale * relative[..., 1:]], axis=-1)
+    root = scale * root
     localized = localize(relative, lbs_weights, association)
     root = jnp.broadcast_to(root[..., None, :], localized.shape[:-1] + (6,))
     return jnp.concatenate([localized, root], axis=-1)
