@@ -183,7 +183,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # trained on 2-step rollouts, the model's own errors compound (its surface shrank 0.25 mm a
     # step) and it fell behind its untrained start by step 4 (tuned on the training split).
     # The pose derivatives are read as per-second rates (x60 at 60 fps): at their own scale,
-    # ~1e-3 a frame, 350 steps left Pose+dPose within 1e-3 mm of Pose; as rates it is 4-6 %
+    # ~1e-3 a frame, 350 steps left Pose+dPose 0.3-3 % behind Pose; as rates it is 4-6 %
     # below Pose at steps 1, 2 and 4 (training split), while a 10x learning rate made every
     # step worse.
     "quick": {
