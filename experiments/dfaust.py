@@ -266,7 +266,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
         scores = files.read_json(out / "eval" / f"{method}.json")
         for name in report.SETS:
             results[name][row] = scores[name]
-    _render(cache, out, methods, evaluation, config)
+    _render(cache, out, methods, evaluation, rows)
     timed("report", started)
     report_settings = {"subject": subject, "preset": config.preset, "data_root": record["data_root"],
                        "evaluation": record["config"]["evaluation"], "config": record["config"], "methods": methods,
@@ -348,9 +348,9 @@ def _gif_sequence(cache: Cache) -> str:
     return cache.split("extrapolation")[0][0]
 
 
-def _render(cache: Cache, out: Path, methods, evaluation, config: ExperimentConfig) -> None:
+def _render(cache: Cache, out: Path, methods, evaluation, rows: dict) -> None:
     """renders/<set>_<sequence>_frame<t>_step<s>.png for the first start's reported steps, and
-    renders/rollout_<method>.gif."""
+    renders/rollout_<method>.gif; rows names each method's row (`report.row_name`)."""
     body = cache.body()
     faces = np.asarray(body.faces)
     meshes = {method: report.load_meshes(out / "eval" / f"{method}-meshes.npz") for method in methods}
@@ -368,7 +368,7 @@ def _render(cache: Cache, out: Path, methods, evaluation, config: ExperimentConf
         if step not in shown_steps:
             continue
         t = start + step - 1
-        predictions = {report.row_name(config.with_method(m).model): (meshes[m][key].vertices, meshes[m][key].faces)
+        predictions = {rows[m]: (meshes[m][key].vertices, meshes[m][key].faces)
                        for m in methods if key in meshes[m]}
         report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{step:02d}.png", cache.scan(name, t),
                                  predictions, fitted(name, t), f"{name} frame {t}, rollout step {step}")

@@ -36,7 +36,7 @@ def row_name(model: ModelConfig) -> str:
     additions = []
     if model.body_prior:
         additions.append(f"{'hold' if model.method == 'ours' else 'body'} prior")
-    if model.derivative_scale != 1.0 and model.method in ("ours", "pose_dpose"):
+    if model.derivative_scale != 1.0 and model.reads_derivatives:
         additions.append(f"dPose x{model.derivative_scale:g}")
     name = PAPER_NAMES[model.method]
     return f"{name} ({', '.join(additions)})" if additions else name

@@ -99,6 +99,10 @@ class ModelConfig:
         return self.method == "ours"
 
     @property
+    def reads_derivatives(self) -> bool:
+        return self.method in ("ours", "pose_dpose")
+
+    @property
     def pose_frames(self) -> int:
         """How many consecutive poses one prediction reads: T+1, or the TCN's window."""
         return self.tcn_window if self.method == "pose_tcn" else self.history + 1
@@ -200,7 +204,7 @@ class AutoAvatar(nn.Module):
             self.tcn = PoseTCN(c.feature_channels)
         else:
             self.pose_compressor = PoseCompressor(92, c.compressed_channels)
-            if c.method != "pose":
+            if c.reads_derivatives:
                 self.derivative_compressor = PoseCompressor(98, c.compressed_channels)
         self.unet = UNet(c.unet_channels, c.feature_channels + int(c.body_prior))
         self.decoder = SDFDecoder(hidden=c.decoder_hidden, feature_channels=c.feature_channels,
@@ -223,7 +227,7 @@ class AutoAvatar(nn.Module):
             maps = to_uv(raster, self.tcn(jnp.moveaxis(localized, 0, 1)))
         else:
             maps = [self.pose_compressor(to_uv(raster, F.pose_features(poses[-1], weights, association)))]
-            if c.method != "pose":
+            if c.reads_derivatives:
                 derivatives = F.derivative_features(poses[:-1], poses[1:], weights, association,
                                                     c.derivative_scale)
                 maps += list(self.derivative_compressor(to_uv(raster, derivatives)))
