@@ -265,3 +265,40 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
         assert np.median(error) < 1e-3, (method, np.median(error))
         ratio = np.median(error) / np.median(error_uncalibrated)
         assert ratio < 0.4, (method, np.median(error), np.median(error_uncalibrated))
+
+
+def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context16, small_body, prior_model):
+    """learned_retention reads one more UNet channel: zero at initialisation, so the untrained
+    model is the hold prior's exactly; with that channel's output bias at b the held heights
+    are scaled by 2 sigmoid(8 tanh(b)), and the channel's gradient is first order at step 0."""
+    model, _ = small_body
+    hold_config, net, hold_params = prior_model
+    config = dataclasses.replace(hold_config, learned_retention=True)
+    retaining = AutoAvatar(config)
+    n = model.num_vertices
+    latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
+    heights = jnp.zeros((config.history, n)).at[-1].set(latest)
+    poses = jnp.zeros((config.pose_frames, 75))
+    params = jax.jit(retaining.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
+    assert params["params"]["unet"]["out_conv"]["bias"].shape == (config.feature_channels + 2,)
+    encode = jax.jit(lambda net, params, heights: net.apply(params, context16, heights, poses, method="encode"),
+                     static_argnums=0)
+    np.testing.assert_allclose(encode(retaining, params, heights)[:, -1], encode(net, hold_params, heights)[:, -1],
+                               atol=1e-7)
+
+    bias = 0.2
+    scaled = jax.tree_util.tree_map(lambda x: x, params)
+    scaled["params"]["unet"]["out_conv"]["bias"] = scaled["params"]["unet"]["out_conv"]["bias"].at[-2].set(bias)
+    retention = 2.0 / (1.0 + np.exp(-8.0 * np.tanh(bias)))
+    assert 1.2 < retention < 1.9
+    np.testing.assert_allclose(encode(retaining, scaled, heights)[:, -1],
+                               encode(retaining, params, heights.at[-1].multiply(retention))[:, -1], atol=1e-6)
+
+    def offsets_loss(params):
+        return jnp.sum(retaining.apply(params, context16, heights, poses, method="encode")[:, -1] ** 2)
+
+    gradient = jax.jit(jax.grad(offsets_loss))(params)["params"]["unet"]["out_conv"]["bias"]
+    assert float(jnp.abs(gradient[-2])) > 0.0
+
+    with pytest.raises(ValueError, match="learned_retention .* needs body_prior=True"):
+        ModelConfig(learned_retention=True)

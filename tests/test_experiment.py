@@ -1,6 +1,7 @@
 """`python -m experiments.dfaust` end to end on the tiny subject (the session's shared run),
 its re-run, its refusals of bad input."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -321,6 +322,10 @@ def test_row_names_say_which_additions_to_the_paper_are_on():
     # Pose reads no derivatives, so their scale is no part of its model.
     assert quick == {"ours": "Ours (hold prior, dPose x60)", "pose": "Pose (body prior)",
                      "pose_dpose": "Pose+dPose (body prior, dPose x60)"}
+    # Only a model that holds heights has a retention to learn.
+    retaining = dataclasses.replace(get_config("quick").model, learned_retention=True)
+    assert report.row_name(retaining) == "Ours (hold prior, learned retention, dPose x60)"
+    assert report.row_name(dataclasses.replace(retaining, method="pose")) == "Pose (body prior)"
     rows = [*quick.values(), "Hold (untrained)", "Body (untrained)", "Pose+dPose"]
     assert report._ordered(rows) == ["Body (untrained)", "Hold (untrained)", "Pose (body prior)", "Pose+dPose",
                                      "Pose+dPose (body prior, dPose x60)", "Ours (hold prior, dPose x60)"]

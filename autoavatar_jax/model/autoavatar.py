@@ -35,6 +35,9 @@ from autoavatar_jax.model.unet import PoseCompressor, UNet
 PRIOR_CALIBRATION_HEIGHT = 0.01
 # The body prior's learned height residual spans +- this (m): soft tissue's few centimetres.
 PRIOR_RESIDUAL_SCALE = 0.03
+# The learned retention is 2 sigmoid(this x the UNet's channel): 1 (holding) at initialisation,
+# and a slope there large enough for a short run's steps of ~1e-4 to move it by tenths.
+RETENTION_SLOPE = 8.0
 
 METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
 PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN"}
@@ -63,7 +66,14 @@ class ModelConfig:
     at 60 fps a frame's relative rotations are ~1e-3, tens of times smaller than the pose
     features, so a short run's weights cannot grow enough to read them; the frame rate makes
     them per-second rates of the pose features' size. Another addition (1, the paper's, is
-    the default)."""
+    the default).
+
+    learned_retention (with body_prior, for 'ours') multiplies the held latest height by a
+    per-vertex retention in (0, 2) read from one more UNet output channel, 1 at
+    initialisation: held offsets go stale over a rollout (the fit error and tissue of the frame
+    they came from), and decaying them towards the pose-driven residual is one number per
+    texel for the network, where cancelling them through the residual is a map it must learn.
+    Another addition (off is the paper's, and the hold prior alone)."""
 
     method: str = "ours"
     uv_resolution: int = 256
@@ -78,6 +88,7 @@ class ModelConfig:
     body_prior: bool = False
     prior_width: float = 0.02
     derivative_scale: float = 1.0
+    learned_retention: bool = False
     # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
     # float32 resolution: a looser tolerance and capped iterations keep rollouts cheap.
     height_atol: float = 1e-5
@@ -93,6 +104,8 @@ class ModelConfig:
             )
         if self.history < 2:
             raise ValueError(f"history must be at least 2 frames, got {self.history}")
+        if self.learned_retention and not self.body_prior:
+            raise ValueError("learned_retention scales the body prior's held heights: it needs body_prior=True")
 
     @property
     def uses_heights(self) -> bool:
@@ -101,6 +114,11 @@ class ModelConfig:
     @property
     def reads_derivatives(self) -> bool:
         return self.method in ("ours", "pose_dpose")
+
+    @property
+    def retains(self) -> bool:
+        """Whether the held latest heights are scaled by a learned retention."""
+        return self.learned_retention and self.uses_heights
 
     @property
     def pose_frames(self) -> int:
@@ -206,14 +224,15 @@ class AutoAvatar(nn.Module):
             self.pose_compressor = PoseCompressor(92, c.compressed_channels)
             if c.reads_derivatives:
                 self.derivative_compressor = PoseCompressor(98, c.compressed_channels)
-        self.unet = UNet(c.unet_channels, c.feature_channels + int(c.body_prior))
+        self.unet = UNet(c.unet_channels, c.feature_channels + int(c.body_prior) + int(c.retains))
         self.decoder = SDFDecoder(hidden=c.decoder_hidden, feature_channels=c.feature_channels,
                                   zero_output=c.body_prior)
 
     def encode(self, context: BodyContext, heights, poses):
         """Per-vertex dynamic features Z (N,C) of the next frame; (N,C+1) with body_prior, the
         prior's height offsets as the last channel: the latest heights for 'ours' (zero for
-        the baselines) plus the UNet's learned residual, less the prior's bias.
+        the baselines; times the learned retention with learned_retention) plus the UNet's
+        learned residual, less the prior's bias.
 
         heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
         poses (config.pose_frames,75), the last one being the frame to predict.
@@ -239,10 +258,12 @@ class AutoAvatar(nn.Module):
             # A line without a crossing (at h_min, or inside throughout) is no evidence of the
             # surface, so the body it is.
             latest = jnp.where(crossed(heights[-1], c.h_min, c.h_max), heights[-1], 0.0) if c.uses_heights else 0.0
+            if c.retains:
+                latest = latest * 2.0 * jax.nn.sigmoid(RETENTION_SLOPE * features[:, -2])
             height = latest + PRIOR_RESIDUAL_SCALE * features[:, -1]
             at_zero, at_calibration = context.prior_bias
             offsets = height - (at_zero + (at_calibration - at_zero) * height / PRIOR_CALIBRATION_HEIGHT)
-            features = jnp.concatenate([features[:, :-1], offsets[:, None]], axis=-1)
+            features = jnp.concatenate([features[:, :c.feature_channels], offsets[:, None]], axis=-1)
         return features
 
     def decode(self, neighbour_features, distance, cosine):
