@@ -185,10 +185,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # The pose derivatives are read as per-second rates (x60 at 60 fps): at their own scale,
     # ~1e-3 a frame, 350 steps left Pose+dPose 0.3-3 % behind Pose; as rates it is 4-6 %
     # below Pose at steps 1, 2 and 4 (training split), while a 10x learning rate made every
-    # step worse.
+    # step worse. Ours's held surface goes stale over a rollout; a learned retention of it
+    # took Ours from 1.54 / 3.03 / 4.72 mm to 1.50 / 2.78 / 3.97 at steps 1 / 4 / 30 (training
+    # split), where 8-step rollouts instead cost 12 % at step 1 for 1 % at step 30.
     "quick": {
         "data": dict(points=4096, frames=180),
-        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True, derivative_scale=60.0),
+        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True, derivative_scale=60.0,
+                      learned_retention=True),
         "train": dict(stage1_steps=250, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
                       loss_weights=dict(surface=50.0, normal=0.1), stage1_points=(1024, 1024, 256),
                       stage2_points=(512, 512, 256), checkpoint_every=25, log_every=10),

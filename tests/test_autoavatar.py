@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.model.autoavatar import (
     METHODS,
+    RETENTION_SLOPE,
     AutoAvatar,
     ModelConfig,
     build_context,
@@ -270,7 +271,7 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
 def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context16, small_body, prior_model):
     """learned_retention reads one more UNet channel: zero at initialisation, so the untrained
     model is the hold prior's exactly; with that channel's output bias at b the held heights
-    are scaled by 2 sigmoid(8 tanh(b)), and the channel's gradient is first order at step 0."""
+    are scaled by 2 sigmoid(RETENTION_SLOPE tanh(b)), and the channel's gradient is first order at step 0."""
     model, _ = small_body
     hold_config, net, hold_params = prior_model
     config = dataclasses.replace(hold_config, learned_retention=True)
@@ -286,10 +287,10 @@ def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context
     np.testing.assert_allclose(encode(retaining, params, heights)[:, -1], encode(net, hold_params, heights)[:, -1],
                                atol=1e-7)
 
-    bias = 0.2
+    bias = 0.02
     scaled = jax.tree_util.tree_map(lambda x: x, params)
     scaled["params"]["unet"]["out_conv"]["bias"] = scaled["params"]["unet"]["out_conv"]["bias"].at[-2].set(bias)
-    retention = 2.0 / (1.0 + np.exp(-8.0 * np.tanh(bias)))
+    retention = 2.0 / (1.0 + np.exp(-RETENTION_SLOPE * np.tanh(bias)))
     assert 1.2 < retention < 1.9
     np.testing.assert_allclose(encode(retaining, scaled, heights)[:, -1],
                                encode(retaining, params, heights.at[-1].multiply(retention))[:, -1], atol=1e-6)

@@ -13,12 +13,15 @@ from experiments import dfaust, report
 
 from helpers import count_writes
 
+# The quick preset's Ours row: every addition to the paper that is on, named.
+OURS_ROW = "Ours (hold prior, learned retention, dPose x60)"
+
 
 def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     out = tiny_experiment
     results = json.loads((out / "results.json").read_text())
     for split, starts in (("interpolation", 1), ("extrapolation", 2)):
-        for method in ("Ours (hold prior, dPose x60)", "Pose (body prior)", "Body (untrained)", "Hold (untrained)"):
+        for method in (OURS_ROW, "Pose (body prior)", "Body (untrained)", "Hold (untrained)"):
             scores = results[split][method]
             # 12 frames, a start every 4 with 3 before and 2 from it: interpolation [6, 12)
             # starts at 10 only, extrapolation [0, 12) at 4 and 8.
@@ -30,7 +33,7 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     assert results["settings"]["evaluation"]["steps"] == [1, 2]
     assert results["paper_table_1"]["extrapolation"]["Ours"]["scan_to_pred_mm"][0] == 1.150
     markdown = (out / "results.md").read_text()
-    assert "**Ours (hold prior, dPose x60)** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
+    assert f"**{OURS_ROW}** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
     assert "**Hold (untrained)** (this run)" in markdown and "Rows marked 'untrained'" in markdown
     assert (out / "error_vs_rollout.png").stat().st_size > 10_000
     assert sorted(p.name for p in (out / "renders").glob("*.gif")) == ["rollout_ours.gif", "rollout_pose.gif"]
@@ -110,7 +113,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
     settings = config.evaluation
     assert settings.mesh_resolution == 32
-    scores = json.loads((out / "results.json").read_text())["interpolation"]["Ours (hold prior, dPose x60)"]
+    scores = json.loads((out / "results.json").read_text())["interpolation"][OURS_ROW]
     for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):
         body = pose_body(context.body, poses[frame : frame + 1])[0][0]
         grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
@@ -320,12 +323,12 @@ def test_row_names_say_which_additions_to_the_paper_are_on():
     assert paper == {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose"}
     quick = {m: report.row_name(get_config("quick").with_method(m).model) for m in ("ours", "pose", "pose_dpose")}
     # Pose reads no derivatives, so their scale is no part of its model.
-    assert quick == {"ours": "Ours (hold prior, dPose x60)", "pose": "Pose (body prior)",
+    assert quick == {"ours": OURS_ROW, "pose": "Pose (body prior)",
                      "pose_dpose": "Pose+dPose (body prior, dPose x60)"}
-    # Only a model that holds heights has a retention to learn.
-    retaining = dataclasses.replace(get_config("quick").model, learned_retention=True)
-    assert report.row_name(retaining) == "Ours (hold prior, learned retention, dPose x60)"
-    assert report.row_name(dataclasses.replace(retaining, method="pose")) == "Pose (body prior)"
+    # The hold prior alone, without the learned retention; only a model that holds heights has one.
+    holding = dataclasses.replace(get_config("quick").model, learned_retention=False)
+    assert report.row_name(holding) == "Ours (hold prior, dPose x60)"
+    assert report.row_name(dataclasses.replace(holding, method="pose", learned_retention=True)) == "Pose (body prior)"
     rows = [*quick.values(), "Hold (untrained)", "Body (untrained)", "Pose+dPose"]
     assert report._ordered(rows) == ["Body (untrained)", "Hold (untrained)", "Pose (body prior)", "Pose+dPose",
-                                     "Pose+dPose (body prior, dPose x60)", "Ours (hold prior, dPose x60)"]
+                                     "Pose+dPose (body prior, dPose x60)", OURS_ROW]

@@ -36,8 +36,9 @@ PRIOR_CALIBRATION_HEIGHT = 0.01
 # The body prior's learned height residual spans +- this (m): soft tissue's few centimetres.
 PRIOR_RESIDUAL_SCALE = 0.03
 # The learned retention is 2 sigmoid(this x the UNet's channel): 1 (holding) at initialisation,
-# and a slope there large enough for a short run's steps of ~1e-4 to move it by tenths.
-RETENTION_SLOPE = 8.0
+# with a slope there that lets a short run's Adam steps of ~1e-4 move it by tenths (tuned on
+# the training split: 32 came out 0-6 % below 8 from step 4 on and level before it).
+RETENTION_SLOPE = 32.0
 
 METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
 PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN"}
