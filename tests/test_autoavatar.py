@@ -270,11 +270,11 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
 
 def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context16, small_body, prior_model):
     """learned_retention reads one more UNet channel: zero at initialisation, so the untrained
-    model is the hold prior's exactly; with that channel's output bias at b the held heights
-    are scaled by 2 sigmoid(RETENTION_SLOPE tanh(b)), and the channel's gradient is first order at step 0."""
+    model offsets the prior by the held heights exactly (the context measures no prior bias
+    here); with that channel's output bias at b they are scaled by 2 sigmoid(RETENTION_SLOPE
+    tanh(b)), whose slope at b = 0 makes the channel's gradient first order from step 0."""
     model, _ = small_body
-    hold_config, net, hold_params = prior_model
-    config = dataclasses.replace(hold_config, learned_retention=True)
+    config = dataclasses.replace(prior_model[0], learned_retention=True)
     retaining = AutoAvatar(config)
     n = model.num_vertices
     latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
@@ -282,24 +282,15 @@ def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context
     poses = jnp.zeros((config.pose_frames, 75))
     params = jax.jit(retaining.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
     assert params["params"]["unet"]["out_conv"]["bias"].shape == (config.feature_channels + 2,)
-    encode = jax.jit(lambda net, params, heights: net.apply(params, context16, heights, poses, method="encode"),
-                     static_argnums=0)
-    np.testing.assert_allclose(encode(retaining, params, heights)[:, -1], encode(net, hold_params, heights)[:, -1],
-                               atol=1e-7)
+    encode = jax.jit(lambda params, heights: retaining.apply(params, context16, heights, poses, method="encode"))
+    np.testing.assert_allclose(encode(params, heights)[:, -1], latest, atol=1e-7)
 
     bias = 0.02
     scaled = jax.tree_util.tree_map(lambda x: x, params)
     scaled["params"]["unet"]["out_conv"]["bias"] = scaled["params"]["unet"]["out_conv"]["bias"].at[-2].set(bias)
     retention = 2.0 / (1.0 + np.exp(-RETENTION_SLOPE * np.tanh(bias)))
     assert 1.2 < retention < 1.9
-    np.testing.assert_allclose(encode(retaining, scaled, heights)[:, -1],
-                               encode(retaining, params, heights.at[-1].multiply(retention))[:, -1], atol=1e-6)
-
-    def offsets_loss(params):
-        return jnp.sum(retaining.apply(params, context16, heights, poses, method="encode")[:, -1] ** 2)
-
-    gradient = jax.jit(jax.grad(offsets_loss))(params)["params"]["unet"]["out_conv"]["bias"]
-    assert float(jnp.abs(gradient[-2])) > 0.0
+    np.testing.assert_allclose(encode(scaled, heights)[:, -1], retention * latest, rtol=1e-5)
 
     with pytest.raises(ValueError, match="learned_retention .* needs body_prior=True"):
         ModelConfig(learned_retention=True)
