@@ -20,6 +20,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import orbax.checkpoint as ocp
 
@@ -79,7 +80,8 @@ def init_state(config: ExperimentConfig, context: BodyContext) -> TrainState:
     params = init_params(init_key, context, config.model)
     return TrainState(
         params=params,
-        opt_state=make_optimizer(config.train).init(params),
+        # Jitted: optax's init builds its zeros one dispatch per leaf.
+        opt_state=jax.jit(make_optimizer(config.train).init)(params),
         step=jnp.zeros((), jnp.int32),
         key=jax.random.key_data(stream),
         nonfinite=jnp.zeros((), jnp.int32),
@@ -125,7 +127,9 @@ class Checkpoints:
         return self.manager.latest_step()
 
     def save(self, state: TrainState) -> None:
-        if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(state.params)):
+        # On the host: orbax fetches the leaves anyway, and a device check compiled one
+        # reduction per leaf shape.
+        if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(state.params)):
             raise FloatingPointError("refusing to checkpoint non-finite parameters")
         self.manager.save(int(state.step), args=ocp.args.StandardSave(named_leaves(state)))
         self.manager.wait_until_finished()

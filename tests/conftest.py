@@ -38,13 +38,19 @@ EXPERIMENT_ARGS = [
     "--mesh-resolution", "32", "--quiet",
 ]
 
-_compilation_cache = None
+# Set by the controller of a pytest-xdist run for its workers, which then share one cache:
+# a program that both the tiny experiment and a training test compile is compiled once.
+CACHE_VARIABLE = "AUTOAVATAR_TEST_XLA_CACHE"
+_own_compilation_cache = None
 
 
 def pytest_configure(config):
-    global _compilation_cache
-    _compilation_cache = tempfile.mkdtemp(prefix="autoavatar-xla-cache-")
-    jax.config.update("jax_compilation_cache_dir", _compilation_cache)
+    global _own_compilation_cache
+    directory = os.environ.get(CACHE_VARIABLE)
+    if directory is None:
+        directory = _own_compilation_cache = tempfile.mkdtemp(prefix="autoavatar-xla-cache-")
+        os.environ[CACHE_VARIABLE] = directory
+    jax.config.update("jax_compilation_cache_dir", directory)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
@@ -54,13 +60,14 @@ def pytest_configure(config):
 # read the tiny cache, which the experiment's worker already holds when it gets to them.
 WORKER_GROUPS = {
     "test_animate": "experiment", "test_experiment": "experiment", "test_train": "training",
-    "test_sharding": "training",
     "test_data_formats": "full-body", "test_observers": "full-body", "test_synthetic4d": "full-body",
     "test_synthetic_body": "full-body", "test_uv": "full-body",
 }
-# Handed out longest first (measured), so that neither worker is left with a long group at the end.
-GROUP_ORDER = ["experiment", "training", "test_evaluate", "test_autoavatar", "full-body", "test_prepare",
-               "test_unet", "test_model_features", "test_heights"]
+# Handed out in this order, two to each worker to begin with, longest first (measured) so
+# that neither worker is left with a long group at the end. The training tests come after
+# the tiny experiment has trained: its 'ours' steps are theirs, read from the shared cache.
+GROUP_ORDER = ["experiment", "test_autoavatar", "test_sharding", "training", "test_evaluate", "full-body",
+               "test_model_features", "test_unet", "test_heights", "test_prepare"]
 
 
 def pytest_collection_modifyitems(config, items):
@@ -77,8 +84,8 @@ def pytest_collection_modifyitems(config, items):
 
 
 def pytest_unconfigure(config):
-    if _compilation_cache is not None:
-        shutil.rmtree(_compilation_cache, ignore_errors=True)
+    if _own_compilation_cache is not None:
+        shutil.rmtree(_own_compilation_cache, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

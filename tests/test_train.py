@@ -454,7 +454,7 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
     into per-channel constants at tanh's bounds and the loss stalls near 6 mm."""
     weights = LossWeights(surface=2.0, normal=0.5, eikonal=0.5, off_surface=0.2)
     config = with_train(
-        TINY, stage1_steps=300, stage2_steps=0, learning_rate=3e-4, stage1_points=(256, 256, 64), loss_weights=weights
+        TINY, stage1_steps=120, stage2_steps=0, learning_rate=3e-4, stage1_points=(256, 256, 64), loss_weights=weights
     )
     arrays = {k: np.asarray(v) for k, v in Cache(tiny_cache).arrays("jumping_jacks").items()}
     vertices = np.asarray(data.context.body.v_template)
@@ -472,7 +472,7 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
         state, metrics = step(state, cache, context)
         surface.append(float(metrics["surface"]))
         terms = {k: float(metrics[k]) for k in ("surface", "normal", "eikonal", "off_surface")}
-    # Another learning rate and point counts are another program, compiled once for 300 steps.
+    # Another learning rate and point counts are another program, compiled once for 120 steps.
     assert train_module._jitted_update._cache_size() == compiled + 1
     weighted = sum(getattr(weights, k) * v for k, v in terms.items())
     np.testing.assert_allclose(float(metrics["loss"]), weighted, rtol=1e-5)

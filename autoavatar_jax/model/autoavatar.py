@@ -184,20 +184,23 @@ def prior_bias(context: BodyContext, config: ModelConfig):
     blended tangent planes of the neighbours put the surface when offset by 0 and by
     PRIOR_CALIBRATION_HEIGHT, less that offset (outwards on convex parts, by millimetres);
     0 where no crossing is found. `AutoAvatar.encode` interpolates it linearly in the height."""
+    return jnp.stack([_prior_offset_bias(context, 0.0, config),
+                      _prior_offset_bias(context, PRIOR_CALIBRATION_HEIGHT, config)])
+
+
+# Module-level, so that every context of one body and configuration shares one compilation.
+@functools.partial(jax.jit, static_argnums=2)
+def _prior_offset_bias(context: BodyContext, offset, config: ModelConfig):
     pose = jnp.zeros((75,), jnp.float32)
     exact = dataclasses.replace(config, height_max_steps=16, height_atol=1e-7)
 
     def decode(features, distance, cosine):
         return body_distance(distance, cosine, config.prior_width, features[..., 0])
 
-    @jax.jit
-    def measure(context, offset):
-        frame = posed_frame(context, pose, jnp.full((context.body.num_vertices, 1), offset, jnp.float32))
-        sdf = functools.partial(frame_sdf, decode, frame, neighbours=config.neighbours)
-        heights = encode_heights(sdf, frame.vertices, frame.normals, exact)
-        return jnp.where(crossed(heights, config.h_min, config.h_max), heights - offset, 0.0)
-
-    return jnp.stack([measure(context, 0.0), measure(context, PRIOR_CALIBRATION_HEIGHT)])
+    frame = posed_frame(context, pose, jnp.full((context.body.num_vertices, 1), offset, jnp.float32))
+    sdf = functools.partial(frame_sdf, decode, frame, neighbours=config.neighbours)
+    heights = encode_heights(sdf, frame.vertices, frame.normals, exact)
+    return jnp.where(crossed(heights, config.h_min, config.h_max), heights - offset, 0.0)
 
 
 class PoseTCN(nn.Module):
