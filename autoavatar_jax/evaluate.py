@@ -195,6 +195,10 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
         return
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts, config,
                             settings.horizon)
+    # Committed where meshing reads it, as a restored checkpoint is: jit keys its executables
+    # on whether arguments are committed, so a trained avatar and the untrained one of the
+    # same configuration then share every compiled rollout, SDF and inside test.
+    avatar = jax.device_put(avatar, jax.devices()[0] if mesh is None else mesh.devices.flat[0])
     result = sharded_rollouts(avatar, inputs, mesh, settings.warm_bracket)
     keep_mesh = keep_mesh or (lambda start_index, step: False)
     keep = np.asarray(avatar.context.extremity) < 0.5
