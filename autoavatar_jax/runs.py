@@ -72,6 +72,8 @@ def _init_params(key, context: BodyContext, config: ModelConfig):
 
 # jit keys its executables on the static config: one compilation per model configuration.
 init_params = jax.jit(_init_params, static_argnums=2)
+# Jitted, once per training configuration: optax's init builds its zeros one dispatch per leaf.
+init_optimizer_state = jax.jit(lambda params, config: make_optimizer(config).init(params), static_argnums=1)
 
 
 def init_state(config: ExperimentConfig, context: BodyContext) -> TrainState:
@@ -80,8 +82,7 @@ def init_state(config: ExperimentConfig, context: BodyContext) -> TrainState:
     params = init_params(init_key, context, config.model)
     return TrainState(
         params=params,
-        # Jitted: optax's init builds its zeros one dispatch per leaf.
-        opt_state=jax.jit(make_optimizer(config.train).init)(params),
+        opt_state=init_optimizer_state(params, config.train),
         step=jnp.zeros((), jnp.int32),
         key=jax.random.key_data(stream),
         nonfinite=jnp.zeros((), jnp.int32),
