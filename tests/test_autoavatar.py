@@ -225,19 +225,19 @@ def test_the_body_prior_keeps_a_finger_thin_part_its_own_size():
     k = ModelConfig().neighbours
     tree = scipy.spatial.cKDTree(observers)
 
-    def surface_radius(width, growth, direction):
+    def surface_radius(width, direction):
         rho = np.linspace(0.0, 0.02, 801)
         queries = np.stack([rho * np.cos(direction), rho * np.sin(direction), np.full_like(rho, spacing / 2)], -1)
         distance, cosine = neighbour_geometry(jnp.asarray(queries, jnp.float32), jnp.asarray(observers, jnp.float32),
                                               jnp.asarray(normals, jnp.float32), jnp.asarray(tree.query(queries, k)[1]))
-        outside = np.asarray(body_distance(distance, cosine, width, growth)) > 0
+        outside = np.asarray(body_distance(distance, cosine, width)) > 0
         assert outside.any() and not outside[0]
         return rho[np.argmax(outside)]
 
     directions = (0.0, np.pi / per_ring)  # through an observer column, and between two
-    default = [surface_radius(ModelConfig().prior_width, ModelConfig().prior_width_growth, d) for d in directions]
-    wide = [surface_radius(0.02, 0.0, d) for d in directions]
-    assert max(abs(r - radius) for r in default) < 3e-3, default
+    default = [surface_radius(ModelConfig().prior_width, d) for d in directions]
+    wide = [surface_radius(0.02, d) for d in directions]
+    assert max(abs(r - radius) for r in default) < 2.5e-3, default
     assert min(wide) - radius > 6e-3, wide
 
 
@@ -265,13 +265,6 @@ def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_bod
     assert decoder["Dense_4"] > 0.0 and decoder["Dense_0"] == 0.0
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _reencode(config, params, context, heights, poses):
-    """The heights (N,) at which the untrained model's predicted surface re-encodes."""
-    avatar = Avatar(params, context, config)
-    return avatar.encode(avatar.frame(heights, poses))
-
-
 def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     """Untrained, 'ours' with the prior predicts the last frame's surface and the baselines the
     body: re-encoding their SDFs gives back the latest heights (0 where none was found, the
@@ -294,10 +287,14 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
             method_config = dataclasses.replace(config, method=method)
             net = AutoAvatar(method_config)
             params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
+
+            def reencode(context):
+                avatar = Avatar(params, context, method_config)
+                return avatar.encode(avatar.frame(heights, poses))
+
+            error = np.median(np.abs(np.asarray(jax.jit(reencode)(context) - target)))
             uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
-            error, error_uncalibrated = (
-                np.median(np.abs(np.asarray(_reencode(method_config, params, c, heights, poses) - target)))
-                for c in (context, uncalibrated))
+            error_uncalibrated = np.median(np.abs(np.asarray(jax.jit(reencode)(uncalibrated) - target)))
             assert error < 1e-3, (width, method, error)
             if width == 0.02:
                 assert float(jnp.mean(context.prior_bias[0])) > 2e-3

@@ -52,7 +52,7 @@ class ModelConfig:
 
     body_prior adds a prior signed distance to the decoder's output, so the network starts from
     it and learns the residual: the posed body's own signed distance (the neighbours'
-    tangent-plane distances, blended over prior_width metres, more far from the body) moved out along the normals by
+    tangent-plane distances, blended over prior_width metres) moved out along the normals by
     a per-vertex height offset: for 'ours' the latest height of the history, so the untrained
     autoregressive model already holds the last surface, plus a learned residual of up to
     PRIOR_RESIDUAL_SCALE read from one more UNet output channel. The UNet's output convolution
@@ -87,17 +87,11 @@ class ModelConfig:
     h_min: float = -0.02
     h_max: float = 0.08
     body_prior: bool = False
-    # The prior's blend is over neighbours within about prior_width + prior_width_growth d_0 of
-    # the nearest one, d_0 its distance. Across a finger, a wrist or an armpit a wide blend takes
-    # in the far side's planes, facing the other way: decoding the true heights of
-    # training-split frames gave 1.91 mm scan-to-prediction at 0.02 (5.0 on head, hands and
-    # feet), 0.86 at 0.005 (1.5), and no better below it. Away from the body, planes a few
-    # degrees apart are centimetres apart, and a fixed 5 mm blend turns between them steeply:
-    # the Eikonal residual at uniform box points went from 0.032 to 0.32, it led the loss,
-    # and trained rows came out behind their untrained starts. Growing by 0.1 d_0 it is 0.037,
-    # at a floor of 0.88 mm.
+    # The prior's blend is over neighbours within about prior_width of the nearest one. Across a
+    # finger, a wrist or an armpit that is the far side's planes too, facing the other way:
+    # decoding the true heights of training-split frames gave 1.91 mm scan-to-prediction at
+    # 0.02 (5.0 on head, hands and feet), 0.86 at 0.005 (1.5), and no better below it.
     prior_width: float = 0.005
-    prior_width_growth: float = 0.1
     derivative_scale: float = 1.0
     learned_retention: bool = False
     # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
@@ -115,9 +109,6 @@ class ModelConfig:
             )
         if self.history < 2:
             raise ValueError(f"history must be at least 2 frames, got {self.history}")
-        if not self.prior_width > 0 or not self.prior_width_growth >= 0:
-            raise ValueError(f"prior_width must be > 0 and prior_width_growth >= 0, got {self.prior_width} "
-                             f"and {self.prior_width_growth}")
         if self.learned_retention and not self.body_prior:
             raise ValueError("learned_retention scales the body prior's held heights: it needs body_prior=True")
 
@@ -208,7 +199,7 @@ def _prior_offset_bias(context: BodyContext, offset, config: ModelConfig):
     exact = dataclasses.replace(config, height_max_steps=16, height_atol=1e-7)
 
     def decode(features, distance, cosine):
-        return body_distance(distance, cosine, config.prior_width, config.prior_width_growth, features[..., 0])
+        return body_distance(distance, cosine, config.prior_width, features[..., 0])
 
     frame = posed_frame(context, pose, jnp.full((context.body.num_vertices, 1), offset, jnp.float32))
     sdf = functools.partial(frame_sdf, decode, frame, neighbours=config.neighbours)
@@ -289,8 +280,7 @@ class AutoAvatar(nn.Module):
         c = self.config
         sdf = self.decoder(neighbour_features, distance, cosine)
         if c.body_prior:
-            sdf = sdf + body_distance(distance, cosine, c.prior_width, c.prior_width_growth,
-                                      neighbour_features[..., c.feature_channels])
+            sdf = sdf + body_distance(distance, cosine, c.prior_width, neighbour_features[..., c.feature_channels])
         return sdf
 
     def __call__(self, context: BodyContext, heights, poses, queries):
@@ -370,15 +360,12 @@ def encode_heights(sdf, vertices, normals, config: ModelConfig, guess=None, gues
                           guess=guess, guess_half_width=guess_half_width)
 
 
-def body_distance(distance, cosine, width: float, growth: float, offsets=0.0):
+def body_distance(distance, cosine, width: float, offsets=0.0):
     """An approximate signed distance to the posed body from (P,k) neighbour distances and
-    cosines: the neighbours' tangent-plane distances d c, blended by softmax(-(d - d_0)^2 / w^2)
-    with w = width + growth d_0 (metres; d_0 the nearest neighbour's distance); with offsets
-    (P,k) (heights along the neighbours' normals) the distance to the body's surface moved out
-    by them."""
-    nearest = distance[..., :1]
-    blend = width + growth * nearest
-    weights = jax.nn.softmax(-((distance - nearest) ** 2) / blend**2, axis=-1)
+    cosines: the neighbours' tangent-plane distances d c, blended by softmax(-d^2 / width^2);
+    with offsets (P,k) (heights along the neighbours' normals) the distance to the body's
+    surface moved out by them."""
+    weights = jax.nn.softmax(-((distance - distance[..., :1]) ** 2) / width**2, axis=-1)
     return jnp.sum(weights * (distance * cosine - offsets), axis=-1)
 
 

@@ -73,8 +73,7 @@ class Avatar:
         weights, projected, offsets = self._decoder_inputs(frame)
         sdf = decode_projected(weights, projected[indices], distance, cosine)
         if offsets is not None:
-            sdf = sdf + body_distance(distance, cosine, self.config.prior_width, self.config.prior_width_growth,
-                                      offsets[indices])
+            sdf = sdf + body_distance(distance, cosine, self.config.prior_width, offsets[indices])
         return sdf
 
     def sdf_and_gradient(self, frame: Frame, points):
@@ -86,9 +85,7 @@ class Avatar:
         weights, projected, offsets = self._decoder_inputs(frame)
         sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected[indices], distance, cosine)
         if offsets is not None:
-            def prior(d, c):
-                return body_distance(d, c, self.config.prior_width, self.config.prior_width_growth, offsets[indices])
-
+            prior = lambda d, c: body_distance(d, c, self.config.prior_width, offsets[indices])  # noqa: E731
             prior_sdf, prior_pullback = jax.vjp(prior, distance, cosine)
             prior_distance, prior_cosine = prior_pullback(jnp.ones_like(prior_sdf))
             sdf, d_distance, d_cosine = sdf + prior_sdf, d_distance + prior_distance, d_cosine + prior_cosine
