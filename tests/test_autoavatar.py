@@ -268,39 +268,34 @@ def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_bod
 def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     """Untrained, 'ours' with the prior predicts the last frame's surface and the baselines the
     body: re-encoding their SDFs gives back the latest heights (0 where none was found, the
-    body) and zero. A 2 cm blend's tangent planes miss by millimetres, outwards, and need the
-    calibration for it; the default blend is close to the nearest plane, whose observer lies
-    on the surface, so the re-encoding is close without it."""
+    body) and zero, well within the millimetres by which uncalibrated tangent planes miss."""
     model, layout = small_body
+    config = ModelConfig(uv_resolution=16, body_prior=True)
+    context = build_context(model, layout, config)
+    assert float(jnp.mean(context.prior_bias[0])) > 5e-4  # the uncalibrated prior sits outwards
     n = model.num_vertices
     # A smooth offset field, with one region (the top tenth of the body) without a crossing.
     up = model.v_template[:, 1]
     smooth = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
-    for width in (ModelConfig().prior_width, 0.02):
-        config = ModelConfig(uv_resolution=16, body_prior=True, prior_width=width)
-        context = build_context(model, layout, config)
-        latest = jnp.where(up > jnp.percentile(up, 90), config.h_min, smooth)
-        heights = jnp.zeros((config.history, n)).at[-1].set(latest)
-        expected = {"ours": jnp.where(latest > config.h_min, latest, 0.0), "pose_dpose": jnp.zeros(n)}
-        poses = jnp.zeros((config.pose_frames, 75))
-        for method, target in expected.items():
-            method_config = dataclasses.replace(config, method=method)
-            net = AutoAvatar(method_config)
-            params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
+    latest = jnp.where(up > jnp.percentile(up, 90), config.h_min, smooth)
+    heights = jnp.zeros((config.history, n)).at[-1].set(latest)
+    expected = {"ours": jnp.where(latest > config.h_min, latest, 0.0), "pose_dpose": jnp.zeros(n)}
+    poses = jnp.zeros((config.pose_frames, 75))
+    for method, target in expected.items():
+        method_config = ModelConfig(uv_resolution=16, body_prior=True, method=method)
+        net = AutoAvatar(method_config)
+        params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
 
-            def reencode(context):
-                avatar = Avatar(params, context, method_config)
-                return avatar.encode(avatar.frame(heights, poses))
+        def reencode(context):
+            avatar = Avatar(params, context, method_config)
+            return avatar.encode(avatar.frame(heights, poses))
 
-            error = np.median(np.abs(np.asarray(jax.jit(reencode)(context) - target)))
-            uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
-            error_uncalibrated = np.median(np.abs(np.asarray(jax.jit(reencode)(uncalibrated) - target)))
-            assert error < 1e-3, (width, method, error)
-            if width == 0.02:
-                assert float(jnp.mean(context.prior_bias[0])) > 2e-3
-                assert error / error_uncalibrated < 0.4, (method, error, error_uncalibrated)
-            else:
-                assert error_uncalibrated < 1e-3, (method, error_uncalibrated)
+        error = np.abs(np.asarray(jax.jit(reencode)(context) - target))
+        uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
+        error_uncalibrated = np.abs(np.asarray(jax.jit(reencode)(uncalibrated) - target))
+        assert np.median(error) < 1e-3, (method, np.median(error))
+        ratio = np.median(error) / np.median(error_uncalibrated)
+        assert ratio < 0.4, (method, np.median(error), np.median(error_uncalibrated))
 
 
 def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context16, small_body, prior_model):
