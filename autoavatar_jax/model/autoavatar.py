@@ -87,11 +87,7 @@ class ModelConfig:
     h_min: float = -0.02
     h_max: float = 0.08
     body_prior: bool = False
-    # The prior's blend is over neighbours within about prior_width of the nearest one. Across a
-    # finger, a wrist or an armpit that is the far side's planes too, facing the other way:
-    # decoding the true heights of training-split frames gave 1.91 mm scan-to-prediction at
-    # 0.02 (5.0 on head, hands and feet), 0.86 at 0.005 (1.5), and no better below it.
-    prior_width: float = 0.005
+    prior_width: float = 0.02
     derivative_scale: float = 1.0
     learned_retention: bool = False
     # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
