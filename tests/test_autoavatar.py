@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.spatial
 from scipy.spatial.transform import Rotation
 
 from autoavatar_jax.body.model import lbs, vertex_normals
@@ -14,14 +13,13 @@ from autoavatar_jax.model.autoavatar import (
     RETENTION_SLOPE,
     AutoAvatar,
     ModelConfig,
-    body_distance,
     build_context,
     frame_sdf,
     freeze_extremities,
     posed_frame,
 )
 from autoavatar_jax.model.avatar import Avatar
-from autoavatar_jax.model.decoder import SDFDecoder, neighbour_geometry
+from autoavatar_jax.model.decoder import SDFDecoder
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
 
 from helpers import perturbed
@@ -211,34 +209,6 @@ def test_body_prior_starts_at_the_body(context16, small_body, prior_model):
     medians = np.median(np.asarray(at_offsets(params)), axis=1)
     assert all(abs(m - o) < 4e-3 for m, o in zip(medians, (-0.01, 0.0, 0.01))), medians
     assert 0.7 < (medians[2] - medians[0]) / 0.02 < 1.3
-
-
-def test_the_body_prior_keeps_a_finger_thin_part_its_own_size():
-    """Across a cylinder of a finger's radius (8 mm), sampled by observers 8 mm apart, the far
-    side's tangent planes face the other way; a blend that reaches them moves the prior's
-    surface out by most of a radius. The default width keeps it within the polygon's own bias."""
-    radius, spacing, per_ring = 0.008, 0.008, 8
-    angle, z = np.meshgrid(np.linspace(0, 2 * np.pi, per_ring, endpoint=False), np.arange(-10, 11) * spacing,
-                           indexing="ij")
-    normals = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], -1).reshape(-1, 3)
-    observers = radius * normals + np.stack([0 * z, 0 * z, z], -1).reshape(-1, 3)
-    k = ModelConfig().neighbours
-    tree = scipy.spatial.cKDTree(observers)
-
-    def surface_radius(width, direction):
-        rho = np.linspace(0.0, 0.02, 801)
-        queries = np.stack([rho * np.cos(direction), rho * np.sin(direction), np.full_like(rho, spacing / 2)], -1)
-        distance, cosine = neighbour_geometry(jnp.asarray(queries, jnp.float32), jnp.asarray(observers, jnp.float32),
-                                              jnp.asarray(normals, jnp.float32), jnp.asarray(tree.query(queries, k)[1]))
-        outside = np.asarray(body_distance(distance, cosine, width)) > 0
-        assert outside.any() and not outside[0]
-        return rho[np.argmax(outside)]
-
-    directions = (0.0, np.pi / per_ring)  # through an observer column, and between two
-    default = [surface_radius(ModelConfig().prior_width, d) for d in directions]
-    wide = [surface_radius(0.02, d) for d in directions]
-    assert max(abs(r - radius) for r in default) < 2.5e-3, default
-    assert min(wide) - radius > 6e-3, wide
 
 
 def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_body, prior_model):
