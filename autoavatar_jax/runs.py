@@ -14,6 +14,7 @@ except `extend`, which lets a run go on for more steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import warnings
 from pathlib import Path
@@ -72,8 +73,12 @@ def _init_params(key, context: BodyContext, config: ModelConfig):
 
 # jit keys its executables on the static config: one compilation per model configuration.
 init_params = jax.jit(_init_params, static_argnums=2)
-# Jitted, once per training configuration: optax's init builds its zeros one dispatch per leaf.
-init_optimizer_state = jax.jit(lambda params, config: make_optimizer(config).init(params), static_argnums=1)
+@functools.partial(jax.jit, static_argnums=1)
+def init_optimizer_state(params, config: TrainConfig):
+    """The optimiser's initial state for a parameter pytree (zeros of each leaf's shape for
+    Adam's moments). Jitted, once per training configuration: optax's init builds its zeros
+    one dispatch per leaf."""
+    return make_optimizer(config).init(params)
 
 
 def init_state(config: ExperimentConfig, context: BodyContext) -> TrainState:
