@@ -15,12 +15,16 @@ from autoavatar_jax.host import keep_freed_host_memory
 # Before numpy and jax start their threads (autoavatar_jax.host).
 keep_freed_host_memory()
 
+# The tests' models are tiny and run a few steps, so compiling is most of their time: LLVM at
+# -O1 instead of XLA:CPU's -O2 compiles the same HLO programs faster (the tiny experiment's
+# training updates by 15-18 %, its initialisations by half), and every comparison a test makes
+# is between programs built alike.
 # Under pytest-xdist each worker gets one core's worth of XLA threads: two workers that each
 # ran a two-thread pool on two cores would only take turns.
+test_flags = ["--xla_backend_optimization_level=1"]
 if os.environ.get("PYTEST_XDIST_WORKER"):
-    os.environ["XLA_FLAGS"] = " ".join(
-        [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false"]
-    ).strip()
+    test_flags.append("--xla_cpu_multi_thread_eigen=false")
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *test_flags]).strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
