@@ -24,7 +24,9 @@ keep_freed_host_memory()
 test_flags = ["--xla_backend_optimization_level=1"]
 if os.environ.get("PYTEST_XDIST_WORKER"):
     test_flags.append("--xla_cpu_multi_thread_eigen=false")
-os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *test_flags]).strip()
+# Workers inherit the controller's flags: each is added once.
+xla_flags = os.environ.get("XLA_FLAGS", "").split()
+os.environ["XLA_FLAGS"] = " ".join(xla_flags + [flag for flag in test_flags if flag not in xla_flags])
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
