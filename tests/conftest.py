@@ -17,7 +17,7 @@ keep_freed_host_memory()
 
 # The tests' models are tiny and run a few steps, so compiling is most of their time: LLVM at
 # -O1 instead of XLA:CPU's -O2 compiles the same HLO programs faster (the tiny experiment's
-# training updates by 15-18 %, its initialisations by half), and every comparison a test makes
+# training updates by 16-33 %, its initialisations by half), and every comparison a test makes
 # is between programs built alike.
 # Under pytest-xdist each worker gets one core's worth of XLA threads: two workers that each
 # ran a two-thread pool on two cores would only take turns.
