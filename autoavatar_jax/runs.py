@@ -73,6 +73,8 @@ def _init_params(key, context: BodyContext, config: ModelConfig):
 
 # jit keys its executables on the static config: one compilation per model configuration.
 init_params = jax.jit(_init_params, static_argnums=2)
+
+
 @functools.partial(jax.jit, static_argnums=1)
 def init_optimizer_state(params, config: TrainConfig):
     """The optimiser's initial state for a parameter pytree (zeros of each leaf's shape for
