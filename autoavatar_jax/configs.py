@@ -191,9 +191,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "quick": {
         "data": dict(points=4096, frames=180),
         "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True, derivative_scale=60.0,
-                      learned_retention=True),
+                      learned_retention=True, prior_extremities=True),
         "train": dict(stage1_steps=250, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
-                      loss_weights=dict(surface=50.0, normal=0.1), stage1_points=(1024, 1024, 256),
+                      loss_weights=dict(surface=50.0, normal=1.0), perturbation_sigma=0.01,
+                      stage1_points=(1024, 1024, 256),
                       stage2_points=(512, 512, 256), checkpoint_every=25, log_every=10),
         "evaluation": dict(mesh_resolution=128),
     },

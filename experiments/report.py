@@ -32,11 +32,13 @@ METHOD_ORDER = ("Body", "Hold", "Pose", "PoseTCN", "Pose+dPose", "Ours")
 def row_name(model: ModelConfig) -> str:
     """A trained model's row in the tables: the paper's name, with each addition to the paper
     that is on named in brackets: the quick body prior (the last surface held for 'ours', the
-    body for the baselines), its learned retention of the held surface, and the pose
-    derivatives' scale where the method reads them."""
+    body for the baselines), head, hands and feet kept at it, its learned retention of the
+    held surface, and the pose derivatives' scale where the method reads them."""
     additions = []
     if model.body_prior:
         additions.append(f"{'hold' if model.method == 'ours' else 'body'} prior")
+    if model.prior_extremities:
+        additions.append("prior on head/hands/feet")
     if model.retains:
         additions.append("learned retention")
     if model.derivative_scale != 1.0 and model.reads_derivatives:

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.spatial
 from scipy.spatial.transform import Rotation
 
 from autoavatar_jax.body.model import lbs, vertex_normals
@@ -13,13 +14,15 @@ from autoavatar_jax.model.autoavatar import (
     RETENTION_SLOPE,
     AutoAvatar,
     ModelConfig,
+    body_distance,
     build_context,
+    frame_neighbours,
     frame_sdf,
     freeze_extremities,
     posed_frame,
 )
 from autoavatar_jax.model.avatar import Avatar
-from autoavatar_jax.model.decoder import SDFDecoder
+from autoavatar_jax.model.decoder import SDFDecoder, neighbour_geometry
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
 
 from helpers import perturbed
@@ -51,6 +54,9 @@ def test_config_channels_and_validation():
         ModelConfig(method="snarf")
     with pytest.raises(ValueError, match="multiple of 16"):
         ModelConfig(uv_resolution=100)
+    assert ModelConfig(body_prior=True, prior_extremities=True).frame_channels == 66
+    with pytest.raises(ValueError, match="prior_extremities .* needs body_prior=True"):
+        ModelConfig(prior_extremities=True)
 
 
 # What each method reads, by pose index into its window (the last is the predicted frame's).
@@ -139,10 +145,13 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_the_flax_formulation(contex
     layer's feature rows per observer, the query partials written out; the body prior on, so
     its branch is covered too) against the flax decoder (`AutoAvatar.decode`) through
     `frame_sdf` with reverse-mode autodiff: the SDF, its spatial gradient, and the parameter
-    and feature gradients of the IGR loss. (`Avatar.sdf` against the flax decoder:
+    and feature gradients of the IGR loss; with prior_extremities, whose fading of the
+    decoder is a function of the query too. (`Avatar.sdf` against the flax decoder:
     tests/test_evaluate.py.)"""
     model, _ = small_body
-    config, net, params = prior_model
+    config, _, params = prior_model
+    config = dataclasses.replace(config, prior_extremities=True)
+    net = AutoAvatar(config)
     params = perturbed(params, 5, 3e-2)
     n = model.num_vertices
     heights = 0.005 * jax.random.normal(jax.random.key(0), (config.history, n))
@@ -180,6 +189,41 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_the_flax_formulation(contex
     assert all(float(jnp.abs(v).max()) > 1e-5 for k, v in decoder.items() if "Dense_2']['bias" not in k), decoder.keys()
 
 
+def test_prior_extremities_keep_head_hands_and_feet_at_the_prior(context16, small_body, prior_model):
+    """With prior_extremities, a model whose every layer is live still holds the latest
+    heights (times no retention, plus no residual) on head, hands and feet, and decodes the
+    untrained model's SDF wherever all neighbours are there; elsewhere it has moved off it."""
+    model, _ = small_body
+    config = dataclasses.replace(prior_model[0], learned_retention=True, prior_extremities=True)
+    net = AutoAvatar(config)
+    n = model.num_vertices
+    latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
+    heights = jnp.zeros((config.history, n)).at[-1].set(latest)
+    poses = 0.2 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
+    untrained = jax.jit(net.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
+    live = perturbed(untrained, 6, 3e-2)
+    points = model.v_template + 0.005 * jax.random.normal(jax.random.key(2), model.v_template.shape)
+
+    @jax.jit
+    def evaluate(params):
+        avatar = Avatar(params, context16, config)
+        frame = avatar.frame(heights, poses)
+        indices = frame_neighbours(frame, points, config.neighbours)
+        return frame.features, avatar.sdf(frame, points), context16.extremity[context16.observers][indices]
+
+    (features, sdf, neighbour_mask), (features0, sdf0, _) = evaluate(live), evaluate(untrained)
+    extremity = np.asarray(context16.extremity)
+    on, off = np.all(np.asarray(neighbour_mask) == 1.0, axis=1), np.all(np.asarray(neighbour_mask) == 0.0, axis=1)
+    assert on.sum() > 20 and off.sum() > 20
+    np.testing.assert_allclose(features[:, -1], 1.0 - extremity[np.asarray(context16.observers)])
+    observers_on = extremity[np.asarray(context16.observers)] == 1.0
+    np.testing.assert_allclose(features[observers_on, -2], features0[observers_on, -2], atol=1e-7)
+    np.testing.assert_allclose(sdf[on], sdf0[on], atol=1e-6)
+    moved = np.abs(np.asarray(sdf - sdf0))
+    assert np.median(moved[off]) > 1e-3, np.median(moved[off])
+    assert np.median(np.abs(np.asarray(features - features0))[~observers_on, -2]) > 1e-4
+
+
 def test_freeze_extremities(context16):
     mask = context16.extremity
     features = jnp.ones((mask.shape[0], 4))
@@ -211,6 +255,34 @@ def test_body_prior_starts_at_the_body(context16, small_body, prior_model):
     assert 0.7 < (medians[2] - medians[0]) / 0.02 < 1.3
 
 
+def test_the_body_prior_keeps_a_finger_thin_part_its_own_size():
+    """Across a cylinder of a finger's radius (8 mm), sampled by observers 8 mm apart, the far
+    side's tangent planes face the other way; a blend that reaches them moves the prior's
+    surface out by most of a radius. The default width keeps it within the polygon's own bias."""
+    radius, spacing, per_ring = 0.008, 0.008, 8
+    angle, z = np.meshgrid(np.linspace(0, 2 * np.pi, per_ring, endpoint=False), np.arange(-10, 11) * spacing,
+                           indexing="ij")
+    normals = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], -1).reshape(-1, 3)
+    observers = radius * normals + np.stack([0 * z, 0 * z, z], -1).reshape(-1, 3)
+    k = ModelConfig().neighbours
+    tree = scipy.spatial.cKDTree(observers)
+
+    def surface_radius(width, growth, direction):
+        rho = np.linspace(0.0, 0.02, 801)
+        queries = np.stack([rho * np.cos(direction), rho * np.sin(direction), np.full_like(rho, spacing / 2)], -1)
+        distance, cosine = neighbour_geometry(jnp.asarray(queries, jnp.float32), jnp.asarray(observers, jnp.float32),
+                                              jnp.asarray(normals, jnp.float32), jnp.asarray(tree.query(queries, k)[1]))
+        outside = np.asarray(body_distance(distance, cosine, width, growth)) > 0
+        assert outside.any() and not outside[0]
+        return rho[np.argmax(outside)]
+
+    directions = (0.0, np.pi / per_ring)  # through an observer column, and between two
+    default = [surface_radius(ModelConfig().prior_width, ModelConfig().prior_width_growth, d) for d in directions]
+    wide = [surface_radius(0.02, 0.0, d) for d in directions]
+    assert max(abs(r - radius) for r in default) < 3e-3, default
+    assert min(wide) - radius > 6e-3, wide
+
+
 def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_body, prior_model):
     """With the prior both the UNet's output convolution and the decoder's last layer start at
     zero; the learned height residual still gives the UNet a non-zero gradient at step 0, on
@@ -235,37 +307,45 @@ def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_bod
     assert decoder["Dense_4"] > 0.0 and decoder["Dense_0"] == 0.0
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _reencode(config, params, context, heights, poses):
+    """The heights (N,) at which the untrained model's predicted surface re-encodes."""
+    avatar = Avatar(params, context, config)
+    return avatar.encode(avatar.frame(heights, poses))
+
+
 def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     """Untrained, 'ours' with the prior predicts the last frame's surface and the baselines the
     body: re-encoding their SDFs gives back the latest heights (0 where none was found, the
-    body) and zero, well within the millimetres by which uncalibrated tangent planes miss."""
+    body) and zero. A 2 cm blend's tangent planes miss by millimetres, outwards, and need the
+    calibration for it; the default blend is close to the nearest plane, whose observer lies
+    on the surface, so the re-encoding is close without it."""
     model, layout = small_body
-    config = ModelConfig(uv_resolution=16, body_prior=True)
-    context = build_context(model, layout, config)
-    assert float(jnp.mean(context.prior_bias[0])) > 5e-4  # the uncalibrated prior sits outwards
     n = model.num_vertices
     # A smooth offset field, with one region (the top tenth of the body) without a crossing.
     up = model.v_template[:, 1]
     smooth = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
-    latest = jnp.where(up > jnp.percentile(up, 90), config.h_min, smooth)
-    heights = jnp.zeros((config.history, n)).at[-1].set(latest)
-    expected = {"ours": jnp.where(latest > config.h_min, latest, 0.0), "pose_dpose": jnp.zeros(n)}
-    poses = jnp.zeros((config.pose_frames, 75))
-    for method, target in expected.items():
-        method_config = ModelConfig(uv_resolution=16, body_prior=True, method=method)
-        net = AutoAvatar(method_config)
-        params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
-
-        def reencode(context):
-            avatar = Avatar(params, context, method_config)
-            return avatar.encode(avatar.frame(heights, poses))
-
-        error = np.abs(np.asarray(jax.jit(reencode)(context) - target))
-        uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
-        error_uncalibrated = np.abs(np.asarray(jax.jit(reencode)(uncalibrated) - target))
-        assert np.median(error) < 1e-3, (method, np.median(error))
-        ratio = np.median(error) / np.median(error_uncalibrated)
-        assert ratio < 0.4, (method, np.median(error), np.median(error_uncalibrated))
+    for width in (ModelConfig().prior_width, 0.02):
+        config = ModelConfig(uv_resolution=16, body_prior=True, prior_width=width)
+        context = build_context(model, layout, config)
+        latest = jnp.where(up > jnp.percentile(up, 90), config.h_min, smooth)
+        heights = jnp.zeros((config.history, n)).at[-1].set(latest)
+        expected = {"ours": jnp.where(latest > config.h_min, latest, 0.0), "pose_dpose": jnp.zeros(n)}
+        poses = jnp.zeros((config.pose_frames, 75))
+        for method, target in expected.items():
+            method_config = dataclasses.replace(config, method=method)
+            net = AutoAvatar(method_config)
+            params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
+            uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
+            error, error_uncalibrated = (
+                np.median(np.abs(np.asarray(_reencode(method_config, params, c, heights, poses) - target)))
+                for c in (context, uncalibrated))
+            assert error < 1e-3, (width, method, error)
+            if width == 0.02:
+                assert float(jnp.mean(context.prior_bias[0])) > 2e-3
+                assert error / error_uncalibrated < 0.4, (method, error, error_uncalibrated)
+            else:
+                assert error_uncalibrated < 1e-3, (method, error_uncalibrated)
 
 
 def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context16, small_body, prior_model):

@@ -14,7 +14,7 @@ from experiments import dfaust, report
 from helpers import count_writes
 
 # The quick preset's Ours row: every addition to the paper that is on, named.
-OURS_ROW = "Ours (hold prior, learned retention, dPose x60)"
+OURS_ROW = "Ours (hold prior, prior on head/hands/feet, learned retention, dPose x60)"
 
 
 def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
@@ -323,12 +323,13 @@ def test_row_names_say_which_additions_to_the_paper_are_on():
     assert paper == {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose"}
     quick = {m: report.row_name(get_config("quick").with_method(m).model) for m in ("ours", "pose", "pose_dpose")}
     # Pose reads no derivatives, so their scale is no part of its model.
-    assert quick == {"ours": OURS_ROW, "pose": "Pose (body prior)",
-                     "pose_dpose": "Pose+dPose (body prior, dPose x60)"}
+    extremities = "prior on head/hands/feet"
+    assert quick == {"ours": OURS_ROW, "pose": f"Pose (body prior, {extremities})",
+                     "pose_dpose": f"Pose+dPose (body prior, {extremities}, dPose x60)"}
     # The hold prior alone, without the learned retention; only a model that holds heights has one.
-    holding = dataclasses.replace(get_config("quick").model, learned_retention=False)
+    holding = dataclasses.replace(get_config("quick").model, learned_retention=False, prior_extremities=False)
     assert report.row_name(holding) == "Ours (hold prior, dPose x60)"
     assert report.row_name(dataclasses.replace(holding, method="pose", learned_retention=True)) == "Pose (body prior)"
     rows = [*quick.values(), "Hold (untrained)", "Body (untrained)", "Pose+dPose"]
-    assert report._ordered(rows) == ["Body (untrained)", "Hold (untrained)", "Pose (body prior)", "Pose+dPose",
-                                     "Pose+dPose (body prior, dPose x60)", OURS_ROW]
+    assert report._ordered(rows) == ["Body (untrained)", "Hold (untrained)", quick["pose"], "Pose+dPose",
+                                     quick["pose_dpose"], OURS_ROW]

@@ -52,7 +52,7 @@ class ModelConfig:
 
     body_prior adds a prior signed distance to the decoder's output, so the network starts from
     it and learns the residual: the posed body's own signed distance (the neighbours'
-    tangent-plane distances, blended over prior_width metres) moved out along the normals by
+    tangent-plane distances, blended over prior_width metres, more far from the body) moved out along the normals by
     a per-vertex height offset: for 'ours' the latest height of the history, so the untrained
     autoregressive model already holds the last surface, plus a learned residual of up to
     PRIOR_RESIDUAL_SCALE read from one more UNet output channel. The UNet's output convolution
@@ -74,7 +74,15 @@ class ModelConfig:
     initialisation: held offsets go stale over a rollout (the fit error and tissue of the frame
     they came from), and decaying them towards the pose-driven residual is one number per
     texel for the network, where cancelling them through the residual is a map it must learn.
-    Another addition (off is the paper's, and the hold prior alone)."""
+    Another addition (off is the paper's, and the hold prior alone).
+
+    prior_extremities (with body_prior) keeps head, hands and feet at the prior: the decoder's
+    output, the learned height residual and the retention fade out with the extremity weight
+    (`observers.extremity_mask`), blended over the neighbours as the prior's planes are, so
+    there the untrained model's surface is kept (the body for the baselines, the held surface
+    for 'ours'). A short run's decoder learns structure on fingers and toes finer than the
+    quick preset's 128^3 evaluation grid resolves, which marching cubes turns into error
+    (`docs/architecture.md`). Another addition (off is the paper's)."""
 
     method: str = "ours"
     uv_resolution: int = 256
@@ -87,9 +95,20 @@ class ModelConfig:
     h_min: float = -0.02
     h_max: float = 0.08
     body_prior: bool = False
-    prior_width: float = 0.02
+    # The prior's blend is over neighbours within about prior_width + prior_width_growth d_0 of
+    # the nearest one, d_0 its distance. Across a finger, a wrist or an armpit a wide blend takes
+    # in the far side's planes, facing the other way: decoding the true heights of
+    # training-split frames gave 1.91 mm scan-to-prediction at 0.02 (5.0 on head, hands and
+    # feet), 0.86 at 0.005 (1.5), and no better below it. Away from the body, planes a few
+    # degrees apart are centimetres apart, and a fixed 5 mm blend turns between them steeply:
+    # the Eikonal residual at uniform box points went from 0.032 to 0.32, it led the loss,
+    # and trained rows came out behind their untrained starts. Growing by 0.1 d_0 it is 0.037,
+    # at a floor of 0.88 mm.
+    prior_width: float = 0.005
+    prior_width_growth: float = 0.1
     derivative_scale: float = 1.0
     learned_retention: bool = False
+    prior_extremities: bool = False
     # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
     # float32 resolution: a looser tolerance and capped iterations keep rollouts cheap.
     height_atol: float = 1e-5
@@ -105,8 +124,13 @@ class ModelConfig:
             )
         if self.history < 2:
             raise ValueError(f"history must be at least 2 frames, got {self.history}")
+        if not self.prior_width > 0 or not self.prior_width_growth >= 0:
+            raise ValueError(f"prior_width must be > 0 and prior_width_growth >= 0, got {self.prior_width} "
+                             f"and {self.prior_width_growth}")
         if self.learned_retention and not self.body_prior:
             raise ValueError("learned_retention scales the body prior's held heights: it needs body_prior=True")
+        if self.prior_extremities and not self.body_prior:
+            raise ValueError("prior_extremities keeps head, hands and feet at the body prior: it needs body_prior=True")
 
     @property
     def uses_heights(self) -> bool:
@@ -128,8 +152,9 @@ class ModelConfig:
 
     @property
     def frame_channels(self) -> int:
-        """Channels of the features `AutoAvatar.encode` returns: C, plus the prior's offsets."""
-        return self.feature_channels + int(self.body_prior)
+        """Channels of the features `AutoAvatar.encode` returns: C, plus the prior's offsets,
+        plus the weight of what is learned with prior_extremities."""
+        return self.feature_channels + int(self.body_prior) + int(self.prior_extremities)
 
     @property
     def unet_channels(self) -> int:
@@ -195,7 +220,7 @@ def _prior_offset_bias(context: BodyContext, offset, config: ModelConfig):
     exact = dataclasses.replace(config, height_max_steps=16, height_atol=1e-7)
 
     def decode(features, distance, cosine):
-        return body_distance(distance, cosine, config.prior_width, features[..., 0])
+        return body_distance(distance, cosine, config.prior_width, config.prior_width_growth, features[..., 0])
 
     frame = posed_frame(context, pose, jnp.full((context.body.num_vertices, 1), offset, jnp.float32))
     sdf = functools.partial(frame_sdf, decode, frame, neighbours=config.neighbours)
@@ -236,7 +261,8 @@ class AutoAvatar(nn.Module):
         """Per-vertex dynamic features Z (N,C) of the next frame; (N,C+1) with body_prior, the
         prior's height offsets as the last channel: the latest heights for 'ours' (zero for
         the baselines; times the learned retention with learned_retention) plus the UNet's
-        learned residual, less the prior's bias.
+        learned residual, less the prior's bias; (N,C+2) with prior_extremities, the weight
+        (1 off head, hands and feet, 0 on them) of what is learned last.
 
         heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
         poses (config.pose_frames,75), the last one being the frame to predict.
@@ -258,26 +284,29 @@ class AutoAvatar(nn.Module):
                 maps.insert(0, to_uv(raster, F.height_features(heights)))
             maps = jnp.concatenate(maps, axis=-1)
         features = from_uv(raster, self.unet(maps))
-        if c.body_prior:
-            # A line without a crossing (at h_min, or inside throughout) is no evidence of the
-            # surface, so the body it is.
-            latest = jnp.where(crossed(heights[-1], c.h_min, c.h_max), heights[-1], 0.0) if c.uses_heights else 0.0
-            if c.retains:
-                latest = latest * 2.0 * jax.nn.sigmoid(RETENTION_SLOPE * features[:, -2])
-            height = latest + PRIOR_RESIDUAL_SCALE * features[:, -1]
-            at_zero, at_calibration = context.prior_bias
-            offsets = height - (at_zero + (at_calibration - at_zero) * height / PRIOR_CALIBRATION_HEIGHT)
-            features = jnp.concatenate([features[:, :c.feature_channels], offsets[:, None]], axis=-1)
-        return features
+        if not c.body_prior:
+            return features
+        learned = 1.0 - context.extremity if c.prior_extremities else 1.0
+        # A line without a crossing (at h_min, or inside throughout) is no evidence of the
+        # surface, so the body it is.
+        latest = jnp.where(crossed(heights[-1], c.h_min, c.h_max), heights[-1], 0.0) if c.uses_heights else 0.0
+        if c.retains:
+            retention = 2.0 * jax.nn.sigmoid(RETENTION_SLOPE * features[:, -2])
+            latest = latest * (1.0 + learned * (retention - 1.0))
+        height = latest + learned * PRIOR_RESIDUAL_SCALE * features[:, -1]
+        at_zero, at_calibration = context.prior_bias
+        offsets = height - (at_zero + (at_calibration - at_zero) * height / PRIOR_CALIBRATION_HEIGHT)
+        extra = [offsets[:, None]] + ([learned[:, None]] if c.prior_extremities else [])
+        return jnp.concatenate([features[:, :c.feature_channels]] + extra, axis=-1)
 
     def decode(self, neighbour_features, distance, cosine):
-        """SDF (P,) from (P,k,C) neighbour features (the output of `encode` gathered) and (P,k)
+        """SDF (P,) from (P,k,C') neighbour features (the output of `encode` gathered) and (P,k)
         distances and cosines."""
         c = self.config
         sdf = self.decoder(neighbour_features, distance, cosine)
-        if c.body_prior:
-            sdf = sdf + body_distance(distance, cosine, c.prior_width, neighbour_features[..., c.feature_channels])
-        return sdf
+        if not c.body_prior:
+            return sdf
+        return with_body_prior(c, sdf, distance, cosine, neighbour_features[..., c.feature_channels:])
 
     def __call__(self, context: BodyContext, heights, poses, queries):
         """Initialisation entry: the SDF (P,) of the next frame at world queries (P,3)."""
@@ -356,13 +385,32 @@ def encode_heights(sdf, vertices, normals, config: ModelConfig, guess=None, gues
                           guess=guess, guess_half_width=guess_half_width)
 
 
-def body_distance(distance, cosine, width: float, offsets=0.0):
+def prior_weights(distance, width: float, growth: float):
+    """The body prior's blend (P,k) of the neighbours at (P,k) distances, nearest first:
+    softmax(-(d - d_0)^2 / w^2) with w = width + growth d_0 (metres)."""
+    nearest = distance[..., :1]
+    blend = width + growth * nearest
+    return jax.nn.softmax(-((distance - nearest) ** 2) / blend**2, axis=-1)
+
+
+def body_distance(distance, cosine, width: float, growth: float, offsets=0.0):
     """An approximate signed distance to the posed body from (P,k) neighbour distances and
-    cosines: the neighbours' tangent-plane distances d c, blended by softmax(-d^2 / width^2);
-    with offsets (P,k) (heights along the neighbours' normals) the distance to the body's
-    surface moved out by them."""
-    weights = jax.nn.softmax(-((distance - distance[..., :1]) ** 2) / width**2, axis=-1)
-    return jnp.sum(weights * (distance * cosine - offsets), axis=-1)
+    cosines: the neighbours' tangent-plane distances d c, blended by `prior_weights`; with
+    offsets (P,k) (heights along the neighbours' normals) the distance to the body's surface
+    moved out by them."""
+    return jnp.sum(prior_weights(distance, width, growth) * (distance * cosine - offsets), axis=-1)
+
+
+def with_body_prior(config: ModelConfig, decoded, distance, cosine, prior_features):
+    """The SDF (P,) of a model with the body prior: the decoder's output decoded (P,) on the
+    prior's `body_distance` at (P,k) distances and cosines, with prior_features (P,k,1) the
+    neighbours' offsets, or (P,k,2) with prior_extremities: the offsets and the weights of
+    what is learned, which scale decoded as the prior blends them."""
+    weights = prior_weights(distance, config.prior_width, config.prior_width_growth)
+    prior = jnp.sum(weights * (distance * cosine - prior_features[..., 0]), axis=-1)
+    if config.prior_extremities:
+        decoded = decoded * jnp.sum(weights * prior_features[..., 1], axis=-1)
+    return decoded + prior
 
 
 def freeze_extremities(features, reference, mask):

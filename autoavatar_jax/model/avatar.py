@@ -21,13 +21,13 @@ from autoavatar_jax.model.autoavatar import (
     BodyContext,
     Frame,
     ModelConfig,
-    body_distance,
     encode_heights,
     frame_geometry,
     frame_neighbours,
     freeze_extremities,
     posed_body,
     posed_frame,
+    with_body_prior,
 )
 from autoavatar_jax.model.decoder import (
     decode_projected,
@@ -70,11 +70,11 @@ class Avatar:
         """The SDF (P,) of a frame at world points (P,3); the decoder only."""
         indices = frame_neighbours(frame, points, self.config.neighbours)
         distance, cosine = frame_geometry(frame, points, indices)
-        weights, projected, offsets = self._decoder_inputs(frame)
+        weights, projected, prior_features = self._decoder_inputs(frame)
         sdf = decode_projected(weights, projected[indices], distance, cosine)
-        if offsets is not None:
-            sdf = sdf + body_distance(distance, cosine, self.config.prior_width, offsets[indices])
-        return sdf
+        if prior_features is None:
+            return sdf
+        return with_body_prior(self.config, sdf, distance, cosine, prior_features[indices])
 
     def sdf_and_gradient(self, frame: Frame, points):
         """The SDF (P,) of a frame at world points (P,3) and its spatial gradient (P,3), what
@@ -82,23 +82,28 @@ class Avatar:
         (`decode_projected_with_partials`), pulled back through the query's geometry."""
         indices = frame_neighbours(frame, points, self.config.neighbours)
         (distance, cosine), geometry_pullback = jax.vjp(lambda p: frame_geometry(frame, p, indices), points)
-        weights, projected, offsets = self._decoder_inputs(frame)
+        weights, projected, prior_features = self._decoder_inputs(frame)
         sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected[indices], distance, cosine)
-        if offsets is not None:
-            prior = lambda d, c: body_distance(d, c, self.config.prior_width, offsets[indices])  # noqa: E731
-            prior_sdf, prior_pullback = jax.vjp(prior, distance, cosine)
-            prior_distance, prior_cosine = prior_pullback(jnp.ones_like(prior_sdf))
-            sdf, d_distance, d_cosine = sdf + prior_sdf, d_distance + prior_distance, d_cosine + prior_cosine
+        if prior_features is not None:
+            def combined(decoded, distance, cosine):
+                return with_body_prior(self.config, decoded, distance, cosine, prior_features[indices])
+
+            sdf, pullback = jax.vjp(combined, sdf, distance, cosine)
+            d_decoded, prior_distance, prior_cosine = pullback(jnp.ones_like(sdf))
+            d_distance = d_decoded[:, None] * d_distance + prior_distance
+            d_cosine = d_decoded[:, None] * d_cosine + prior_cosine
         (gradient,) = geometry_pullback((d_distance, d_cosine))
         return sdf, gradient
 
     def _decoder_inputs(self, frame: Frame):
         """The decoder's weights, the frame's observer features through the first layer's
-        feature half (M,H), and the body prior's observer offsets (M,) (None without it);
-        `AutoAvatar.decode` is the same decoder written as one flax call."""
+        feature half (M,H), and the body prior's channels of the observers (M,1) or (M,2)
+        (`with_body_prior`; None without the prior); `AutoAvatar.decode` is the same decoder
+        written as one flax call."""
         weights = decoder_weights(self.params["params"]["decoder"])
-        offsets = frame.features[:, self.config.feature_channels] if self.config.body_prior else None
-        return weights, project_features(weights, frame.features), offsets
+        c = self.config
+        prior_features = frame.features[:, c.feature_channels:] if c.body_prior else None
+        return weights, project_features(weights, frame.features), prior_features
 
     def encode(self, frame: Frame, guess=None, guess_half_width: float = 0.0):
         """The frame's surface as signed heights (N,) along its own posed body's normals;
