@@ -176,10 +176,14 @@ class ExperimentConfig:
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     # Sized for a 2-core CPU: minutes per method. The body prior (an addition to the paper)
-    # makes such short runs start from the body and the last surface. From that start the
-    # millimetres left are what the loss must see: the surface term is weighted up and the
-    # normal term, whose scan normals and prior facets differ by ~0.2 everywhere, down; stage
-    # 2 is over a quarter of the run, at 3e-5: long enough to move, on rollouts of 4 steps:
+    # makes such short runs start from the body and the last surface; head, hands and feet
+    # stay at it, since what a short run learns there is finer than the 128^3 evaluation mesh.
+    # From that start the millimetres left are what the loss must see: the surface term is
+    # weighted up (x50). The normal term keeps its weight (at 0.1 the surface term was bought
+    # down by flattening the SDF at the scan: ||grad f|| 0.88 there), and the perturbations
+    # are 1 cm, not 10, which puts the Eikonal term's points where the surface is (training
+    # split, docs/architecture.md). Stage 2 is over a quarter of the run, at 3e-5: long
+    # enough to move, on rollouts of 4 steps:
     # trained on 2-step rollouts, the model's own errors compound (its surface shrank 0.25 mm a
     # step) and it fell behind its untrained start by step 4 (tuned on the training split).
     # The pose derivatives are read as per-second rates (x60 at 60 fps): at their own scale,
