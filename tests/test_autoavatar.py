@@ -326,6 +326,7 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     # A smooth offset field, with one region (the top tenth of the body) without a crossing.
     up = model.v_template[:, 1]
     smooth = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
+    parameters = {}  # the blend width is no parameter: one initialisation a method
     for width in (ModelConfig().prior_width, 0.02):
         config = ModelConfig(uv_resolution=16, body_prior=True, prior_width=width)
         context = build_context(model, layout, config)
@@ -335,11 +336,12 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
         poses = jnp.zeros((config.pose_frames, 75))
         for method, target in expected.items():
             method_config = dataclasses.replace(config, method=method)
-            net = AutoAvatar(method_config)
-            params = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
+            if method not in parameters:
+                net = AutoAvatar(method_config)
+                parameters[method] = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
             uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
             error, error_uncalibrated = (
-                np.median(np.abs(np.asarray(_reencode(method_config, params, c, heights, poses) - target)))
+                np.median(np.abs(np.asarray(_reencode(method_config, parameters[method], c, heights, poses) - target)))
                 for c in (context, uncalibrated))
             assert error < 1e-3, (width, method, error)
             if width == 0.02:
