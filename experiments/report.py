@@ -33,14 +33,12 @@ def row_name(model: ModelConfig) -> str:
     """A trained model's row in the tables: the paper's name, with each addition to the paper
     that is on named in brackets: the quick body prior (the last surface held for 'ours', the
     body for the baselines), head, hands and feet kept at it, its learned retention of the
-    held surface and its momentum, and the pose derivatives' scale where the method reads them."""
+    held surface, and the pose derivatives' scale where the method reads them."""
     additions = []
     if model.body_prior:
         additions.append(f"{'hold' if model.method == 'ours' else 'body'} prior")
     if model.prior_extremities:
         additions.append("prior on head/hands/feet")
-    if model.extrapolates:
-        additions.append("learned momentum")
     if model.retains:
         additions.append("learned retention")
     if model.derivative_scale != 1.0 and model.reads_derivatives:

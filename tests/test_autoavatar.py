@@ -11,7 +11,6 @@ from scipy.spatial.transform import Rotation
 from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.model.autoavatar import (
     METHODS,
-    MOMENTUM_SLOPE,
     RETENTION_SLOPE,
     AutoAvatar,
     ModelConfig,
@@ -351,43 +350,29 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
                 assert error_uncalibrated < 1e-3, (method, error_uncalibrated)
 
 
-def test_learned_retention_and_momentum_start_at_holding_and_move_the_held_heights(context16, small_body,
-                                                                                    prior_model):
-    """learned_retention and learned_momentum read one more UNet channel each: zero at
-    initialisation, so the untrained model offsets the prior by the held heights exactly (the
-    context measures no prior bias here); with the retention channel's output bias at b they
-    are scaled by 2 sigmoid(RETENTION_SLOPE tanh(b)), and with the momentum's at b the last
-    change of the heights is added times tanh(MOMENTUM_SLOPE tanh(b)), except where a line of
-    the two latest frames has no crossing. The slopes at b = 0 make both channels' gradients
-    first order from step 0."""
+def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context16, small_body, prior_model):
+    """learned_retention reads one more UNet channel: zero at initialisation, so the untrained
+    model offsets the prior by the held heights exactly (the context measures no prior bias
+    here); with that channel's output bias at b they are scaled by 2 sigmoid(RETENTION_SLOPE
+    tanh(b)), whose slope at b = 0 makes the channel's gradient first order from step 0."""
     model, _ = small_body
-    config = dataclasses.replace(prior_model[0], learned_retention=True, learned_momentum=True)
-    net = AutoAvatar(config)
+    config = dataclasses.replace(prior_model[0], learned_retention=True)
+    retaining = AutoAvatar(config)
     n = model.num_vertices
     latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
-    previous = jnp.where(jnp.arange(n) % 10 == 0, config.h_min, 0.8 * latest)
-    heights = jnp.zeros((config.history, n)).at[-1].set(latest).at[-2].set(previous)
+    heights = jnp.zeros((config.history, n)).at[-1].set(latest)
     poses = jnp.zeros((config.pose_frames, 75))
-    params = jax.jit(net.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
-    c = config.feature_channels
-    assert params["params"]["unet"]["out_conv"]["bias"].shape == (c + 3,)
-    encode = jax.jit(lambda params, heights: net.apply(params, context16, heights, poses, method="encode"))
+    params = jax.jit(retaining.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
+    assert params["params"]["unet"]["out_conv"]["bias"].shape == (config.feature_channels + 2,)
+    encode = jax.jit(lambda params, heights: retaining.apply(params, context16, heights, poses, method="encode"))
     np.testing.assert_allclose(encode(params, heights)[:, -1], latest, atol=1e-7)
 
-    def with_bias(channel, bias):
-        moved = jax.tree_util.tree_map(lambda x: x, params)
-        moved["params"]["unet"]["out_conv"]["bias"] = moved["params"]["unet"]["out_conv"]["bias"].at[channel].set(bias)
-        return moved
-
     bias = 0.02
+    scaled = jax.tree_util.tree_map(lambda x: x, params)
+    scaled["params"]["unet"]["out_conv"]["bias"] = scaled["params"]["unet"]["out_conv"]["bias"].at[-2].set(bias)
     retention = 2.0 / (1.0 + np.exp(-RETENTION_SLOPE * np.tanh(bias)))
     assert 1.2 < retention < 1.9
-    np.testing.assert_allclose(encode(with_bias(c + 1, bias), heights)[:, -1], retention * latest, rtol=1e-5)
-    momentum = np.tanh(MOMENTUM_SLOPE * np.tanh(bias))
-    assert 0.2 < momentum < 0.5
-    change = np.where(np.arange(n) % 10 == 0, 0.0, 0.2 * latest)
-    np.testing.assert_allclose(encode(with_bias(c, bias), heights)[:, -1], latest + momentum * change, rtol=1e-5)
+    np.testing.assert_allclose(encode(scaled, heights)[:, -1], retention * latest, rtol=1e-5)
 
-    for switch in ("learned_retention", "learned_momentum"):
-        with pytest.raises(ValueError, match=f"{switch} .* needs body_prior=True"):
-            ModelConfig(**{switch: True})
+    with pytest.raises(ValueError, match="learned_retention .* needs body_prior=True"):
+        ModelConfig(learned_retention=True)

@@ -39,9 +39,6 @@ PRIOR_RESIDUAL_SCALE = 0.03
 # with a slope there that lets a short run's Adam steps of ~1e-4 move it by tenths (tuned on
 # the training split: 32 came out 0-6 % below 8 from step 4 on and level before it).
 RETENTION_SLOPE = 32.0
-# The learned momentum is tanh(this x the UNet's channel): 0 at initialisation, with the
-# retention's slope there.
-MOMENTUM_SLOPE = 16.0
 
 METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
 PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN"}
@@ -79,13 +76,6 @@ class ModelConfig:
     texel for the network, where cancelling them through the residual is a map it must learn.
     Another addition (off is the paper's, and the hold prior alone).
 
-    learned_momentum (with body_prior, for 'ours') adds m (h_t - h_{t-1}) to the held latest
-    height h_t, m in (-1, 1) per vertex from one more UNet output channel, 0 at
-    initialisation: soft tissue is a damped oscillator, whose sampled state follows
-    x_{t+1} = a x_t - b x_{t-1} plus its forcing, which the retention (a - b, near 1) and the
-    momentum (b, near 1 for a lightly damped oscillator at 60 fps) write as one number each per
-    texel. Another addition (off is the paper's).
-
     prior_extremities (with body_prior) keeps head, hands and feet at the prior: the decoder's
     output, the learned height residual and the retention fade out with the extremity weight
     (`observers.extremity_mask`), blended over the neighbours as the prior's planes are, so
@@ -118,7 +108,6 @@ class ModelConfig:
     prior_width_growth: float = 0.1
     derivative_scale: float = 1.0
     learned_retention: bool = False
-    learned_momentum: bool = False
     prior_extremities: bool = False
     # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
     # float32 resolution: a looser tolerance and capped iterations keep rollouts cheap.
@@ -140,8 +129,6 @@ class ModelConfig:
                              f"and {self.prior_width_growth}")
         if self.learned_retention and not self.body_prior:
             raise ValueError("learned_retention scales the body prior's held heights: it needs body_prior=True")
-        if self.learned_momentum and not self.body_prior:
-            raise ValueError("learned_momentum extrapolates the body prior's held heights: it needs body_prior=True")
         if self.prior_extremities and not self.body_prior:
             raise ValueError("prior_extremities keeps head, hands and feet at the body prior: it needs body_prior=True")
 
@@ -157,17 +144,6 @@ class ModelConfig:
     def retains(self) -> bool:
         """Whether the held latest heights are scaled by a learned retention."""
         return self.learned_retention and self.uses_heights
-
-    @property
-    def extrapolates(self) -> bool:
-        """Whether the held latest heights are extrapolated by a learned momentum."""
-        return self.learned_momentum and self.uses_heights
-
-    @property
-    def prior_channels(self) -> int:
-        """The UNet's output channels after the C features: the learned momentum, the learned
-        retention and the height residual, each where the configuration has it."""
-        return int(self.extrapolates) + int(self.retains) + int(self.body_prior)
 
     @property
     def pose_frames(self) -> int:
@@ -277,15 +253,14 @@ class AutoAvatar(nn.Module):
             self.pose_compressor = PoseCompressor(92, c.compressed_channels)
             if c.reads_derivatives:
                 self.derivative_compressor = PoseCompressor(98, c.compressed_channels)
-        self.unet = UNet(c.unet_channels, c.feature_channels + c.prior_channels)
+        self.unet = UNet(c.unet_channels, c.feature_channels + int(c.body_prior) + int(c.retains))
         self.decoder = SDFDecoder(hidden=c.decoder_hidden, feature_channels=c.feature_channels,
                                   zero_output=c.body_prior)
 
     def encode(self, context: BodyContext, heights, poses):
         """Per-vertex dynamic features Z (N,C) of the next frame; (N,C+1) with body_prior, the
         prior's height offsets as the last channel: the latest heights for 'ours' (zero for
-        the baselines; extrapolated by the learned momentum with learned_momentum, times the
-        learned retention with learned_retention) plus the UNet's
+        the baselines; times the learned retention with learned_retention) plus the UNet's
         learned residual, less the prior's bias; (N,C+2) with prior_extremities, the weight
         (1 off head, hands and feet, 0 on them) of what is learned last.
 
@@ -315,16 +290,10 @@ class AutoAvatar(nn.Module):
         # A line without a crossing (at h_min, or inside throughout) is no evidence of the
         # surface, so the body it is.
         latest = jnp.where(crossed(heights[-1], c.h_min, c.h_max), heights[-1], 0.0) if c.uses_heights else 0.0
-        channels = iter(features[:, c.feature_channels:].T)
-        held = latest
-        if c.extrapolates:
-            momentum = jnp.tanh(MOMENTUM_SLOPE * next(channels))
-            both = crossed(heights[-1], c.h_min, c.h_max) & crossed(heights[-2], c.h_min, c.h_max)
-            held = held + learned * momentum * jnp.where(both, heights[-1] - heights[-2], 0.0)
         if c.retains:
-            retention = 2.0 * jax.nn.sigmoid(RETENTION_SLOPE * next(channels))
-            held = held + learned * (retention - 1.0) * latest
-        height = held + learned * PRIOR_RESIDUAL_SCALE * next(channels)
+            retention = 2.0 * jax.nn.sigmoid(RETENTION_SLOPE * features[:, -2])
+            latest = latest * (1.0 + learned * (retention - 1.0))
+        height = latest + learned * PRIOR_RESIDUAL_SCALE * features[:, -1]
         at_zero, at_calibration = context.prior_bias
         offsets = height - (at_zero + (at_calibration - at_zero) * height / PRIOR_CALIBRATION_HEIGHT)
         extra = [offsets[:, None]] + ([learned[:, None]] if c.prior_extremities else [])
