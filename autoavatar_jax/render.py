@@ -295,8 +295,20 @@ def _pil_image(image) -> Image.Image:
     return Image.fromarray(array)
 
 
+def _wrapped(draw: ImageDraw.ImageDraw, text: str, font, width: float) -> list[str]:
+    """text broken at spaces into lines no wider than width pixels (a word wider stays whole)."""
+    lines = []
+    for word in text.split():
+        if lines and draw.textlength(f"{lines[-1]} {word}", font=font) <= width:
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    return lines or [""]
+
+
 def side_by_side(images: Sequence[np.ndarray], labels: Sequence[str] | None = None) -> np.ndarray:
-    """Images (H_i,W_i,3) uint8 placed left to right on white, with `labels` centred above them.
+    """Images (H_i,W_i,3) uint8 placed left to right on white, with `labels` centred above them,
+    each broken into as many lines as its image's width needs.
 
     Shorter images are padded below to the tallest: the result is (max H_i + band, sum W_i, 3),
     with no band when `labels` is None.
@@ -310,16 +322,20 @@ def side_by_side(images: Sequence[np.ndarray], labels: Sequence[str] | None = No
     font_size = max(12, height // 32)
     font = ImageFont.load_default(size=font_size)
     padding = font_size // 3
-    band = 0 if labels is None else font.getbbox("Ag")[3] + 2 * padding
+    line_height = font.getbbox("Ag")[3] + padding
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    lines = [] if labels is None else [_wrapped(measure, label, font, panel.width - 2 * padding)
+                                       for label, panel in zip(labels, panels)]
+    band = 0 if labels is None else max(len(label_lines) for label_lines in lines) * line_height + padding
     canvas = Image.new("RGB", (sum(panel.width for panel in panels), height + band), "white")
     draw = ImageDraw.Draw(canvas)
     left = 0
     for index, panel in enumerate(panels):
         canvas.paste(panel, (left, band))
-        if labels is not None:
-            text_left, _, text_right, _ = draw.textbbox((0, 0), labels[index], font=font)
-            draw.text((left + (panel.width - (text_right - text_left)) / 2 - text_left, padding),
-                      labels[index], fill="black", font=font)
+        for row, line in enumerate(lines[index] if labels is not None else []):
+            text_left, _, text_right, _ = draw.textbbox((0, 0), line, font=font)
+            draw.text((left + (panel.width - (text_right - text_left)) / 2 - text_left, padding + row * line_height),
+                      line, fill="black", font=font)
         left += panel.width
     return np.asarray(canvas)
 

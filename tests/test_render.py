@@ -140,6 +140,12 @@ def test_side_by_side_png_and_gif(tmp_path):
     assert panel.dtype == np.uint8 and panel.shape[1] == 192 and panel.shape[0] > 128
     assert np.any(panel[: panel.shape[0] - 128] < 128)  # label text in the band
     assert side_by_side(frames[:2]).shape == (128, 192, 3)
+    # A label wider than its image takes more lines, and its ink stays above its own image.
+    long_label = side_by_side(frames[:2], ["Pose+dPose (body prior, prior on head/hands/feet, dPose x60)", ""])
+    band = long_label.shape[0] - 128
+    assert band > 2 * (panel.shape[0] - 128)
+    ink_columns = np.flatnonzero(np.any(long_label[:band] < 128, axis=(0, 2)))
+    assert ink_columns.size and ink_columns.max() < 96, ink_columns.max()
     with pytest.raises(ValueError, match="labels"):
         side_by_side(frames[:2], ["only one"])
 
