@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from PIL import Image, ImageDraw, ImageFont
 
 from autoavatar_jax import files
@@ -383,11 +384,12 @@ def plot_error_vs_rollout(results: Mapping, path, metrics=("scan_to_pred_mm", "v
 
     `results` is {set: {method: {metric: {"1": value, "2": value, ...}}}} with rollout steps as
     string keys. Missing sets, methods, metrics or steps, and None or non-finite values, are
-    skipped. Each method keeps its colour and marker across subplots.
+    skipped. Each method keeps its colour and marker across subplots, named once in a legend
+    below them (the rows' names are long: a legend in each subplot covered its lines).
     """
     methods = list(dict.fromkeys(method for name in sets for method in results.get(name, {})))
     style = {method: (f"C{i % 10}", "osD^vPX*"[i % 8]) for i, method in enumerate(methods)}
-    figure = Figure(figsize=(5.0 * len(sets), 3.6 * len(metrics)), layout="constrained")
+    figure = Figure(figsize=(5.0 * len(sets), 3.6 * len(metrics) + 0.25 * len(methods)), layout="constrained")
     axes = figure.subplots(len(metrics), len(sets), squeeze=False)
     for row, metric in enumerate(metrics):
         for column, name in enumerate(sets):
@@ -403,7 +405,6 @@ def plot_error_vs_rollout(results: Mapping, path, metrics=("scan_to_pred_mm", "v
                 ax.set_xscale("log", base=2)
                 ax.set_xticks(sorted(ticks), [str(step) for step in sorted(ticks)])
                 ax.minorticks_off()
-                ax.legend(fontsize="small")
             else:
                 ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
                 ax.set_xticks([])
@@ -412,5 +413,8 @@ def plot_error_vs_rollout(results: Mapping, path, metrics=("scan_to_pred_mm", "v
             ax.set_xlabel("rollout length (steps)")
             ax.set_ylabel(METRIC_LABELS.get(metric, metric))
             ax.grid(True, alpha=0.3)
+    handles = [Line2D([], [], color=color, marker=marker, label=method) for method, (color, marker) in style.items()]
+    if handles:
+        figure.legend(handles=handles, loc="outside lower center", fontsize="small")
     with files.atomic_path(path) as tmp:
         figure.savefig(tmp, format="png", dpi=100)
