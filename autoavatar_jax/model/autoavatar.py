@@ -52,9 +52,10 @@ class ModelConfig:
 
     body_prior adds a prior signed distance to the decoder's output, so the network starts from
     it and learns the residual: the posed body's own signed distance (the neighbours'
-    tangent-plane distances, blended over prior_width metres, more far from the body) moved out along the normals by
-    a per-vertex height offset: for 'ours' the latest height of the history, so the untrained
-    autoregressive model already holds the last surface, plus a learned residual of up to
+    tangent-plane distances, blended over prior_width metres plus prior_width_growth times the
+    nearest one's distance) moved out along the normals by a per-vertex height offset: for
+    'ours' the latest height of the history, so the untrained autoregressive model already
+    holds the last surface, plus a learned residual of up to
     PRIOR_RESIDUAL_SCALE read from one more UNet output channel. The UNet's output convolution
     starts at zero (the paper's), the decoder's last layer too (the residual on the prior), so
     the untrained model is the prior exactly; through the offset, the UNet's gradient is first
