@@ -15,13 +15,14 @@ from helpers import count_writes
 
 # The quick preset's Ours row: every addition to the paper that is on, named.
 OURS_ROW = "Ours (hold prior, prior on head/hands/feet, learned retention, dPose x60)"
+POSE_ROW = "Pose (body prior, prior on head/hands/feet)"
 
 
 def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     out = tiny_experiment
     results = json.loads((out / "results.json").read_text())
     for split, starts in (("interpolation", 1), ("extrapolation", 2)):
-        for method in (OURS_ROW, "Pose (body prior)", "Body (untrained)", "Hold (untrained)"):
+        for method in (OURS_ROW, POSE_ROW, "Body (untrained)", "Hold (untrained)"):
             scores = results[split][method]
             # 12 frames, a start every 4 with 3 before and 2 from it: interpolation [6, 12)
             # starts at 10 only, extrapolation [0, 12) at 4 and 8.
@@ -102,16 +103,18 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
 
     encode = jax.jit(lambda history, window: net.apply(params, context, history, window, method=AutoAvatar.encode))
     # Step 1 predicts frame 10 from the ground truth of frames 7-9; step 2 frame 11 from 8, 9
-    # and step 1's re-encoded prediction, head, hands and feet held at step 1's features.
+    # and step 1's re-encoded prediction (bracketed near frame 9's heights first, as the
+    # evaluation does), head, hands and feet held at step 1's features.
+    settings = config.evaluation
     first = encode(heights[7:10], poses[7:11])
     sdf1 = sdf_of(first, poses[10])
     posed = posed_frame(context, poses[10], first)
-    predicted = jax.jit(lambda: encode_heights(sdf1, posed.vertices, posed.normals, model_config))()
+    predicted = jax.jit(lambda: encode_heights(sdf1, posed.vertices, posed.normals, model_config,
+                                               heights[9], settings.warm_bracket))()
     second = encode(jnp.concatenate([heights[8:10], predicted[None]]), poses[8:12])
     second = freeze_extremities(second, first, context.extremity)
     sdf2 = jax.jit(sdf_of(second, poses[11]))
 
-    settings = config.evaluation
     assert settings.mesh_resolution == 32
     scores = json.loads((out / "results.json").read_text())["interpolation"][OURS_ROW]
     for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):

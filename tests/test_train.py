@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from autoavatar_jax import files
+from autoavatar_jax import configs, files
 from autoavatar_jax import train as train_module
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, get_config
 from autoavatar_jax.data.cache import Cache
@@ -311,6 +311,9 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
         return Finished()
 
     monkeypatch.setattr(train_module, "train", record)
+    # A preset whose other weights differ from the defaults too, so keeping them shows.
+    quick_train = {**configs.PRESETS["quick"]["train"], "loss_weights": dict(surface=50.0, normal=0.3)}
+    monkeypatch.setitem(configs.PRESETS["quick"], "train", quick_train)
     argv = ["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "pose", "--surface-weight", "7.5",
             "--learning-rate", "3e-4", "--finetune-learning-rate", "2e-6", "--stage1-steps", "5", "--seed", "3",
             "--uv-resolution", "32", "--differentiable-rollout", "--batch", "2", "--devices", "1", "--quiet"]
@@ -458,6 +461,8 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
     config = with_train(
         TINY, stage1_steps=120, stage2_steps=0, learning_rate=3e-4, stage1_points=(256, 256, 64), loss_weights=weights
     )
+    # The shift covers head, hands and feet too, where prior_extremities would hold it.
+    config = with_model(config, prior_extremities=False)
     arrays = {k: np.asarray(v) for k, v in Cache(tiny_cache).arrays("jumping_jacks").items()}
     vertices = np.asarray(data.context.body.v_template)
     shift = 0.025 + 0.01 * np.sin(4.0 * vertices[:, 1])
@@ -496,7 +501,7 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
 
 HOLD_DIRECTORY = """
 import sys, time
-from autoavatar_jax import files
+from autoavatar_jax import configs, files
 with files.owned_directory(sys.argv[1]):
     print("held", flush=True)
     time.sleep(600)
