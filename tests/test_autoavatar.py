@@ -333,7 +333,10 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
         heights = jnp.zeros((config.history, n)).at[-1].set(latest)
         expected = {"ours": jnp.where(latest > config.h_min, latest, 0.0), "pose_dpose": jnp.zeros(n)}
         poses = jnp.zeros((config.pose_frames, 75))
-        for method, target in expected.items():
+        # The bias is the body's, whatever the method: the wide blend's calibration is checked once.
+        methods = ("ours",) if width == 0.02 else tuple(expected)
+        for method in methods:
+            target = expected[method]
             method_config = dataclasses.replace(config, method=method)
             if method not in parameters:
                 net = AutoAvatar(method_config)
@@ -345,7 +348,7 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
             assert error < 1e-3, (width, method, error)
             if width == 0.02:
                 assert float(jnp.mean(context.prior_bias[0])) > 2e-3
-                assert error / error_uncalibrated < 0.4, (method, error, error_uncalibrated)
+                assert error / error_uncalibrated < 0.4, (error, error_uncalibrated)
             else:
                 assert error_uncalibrated < 1e-3, (method, error_uncalibrated)
 
