@@ -325,15 +325,17 @@ def side_by_side(images: Sequence[np.ndarray], labels: Sequence[str] | None = No
     padding = font_size // 3
     line_height = font.getbbox("Ag")[3] + padding
     measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
-    lines = [] if labels is None else [_wrapped(measure, label, font, panel.width - 2 * padding)
-                                       for label, panel in zip(labels, panels)]
-    band = 0 if labels is None else max(len(label_lines) for label_lines in lines) * line_height + padding
+    if labels is None:
+        lines, band = [[] for _ in panels], 0
+    else:
+        lines = [_wrapped(measure, label, font, panel.width - 2 * padding) for label, panel in zip(labels, panels)]
+        band = max(len(label_lines) for label_lines in lines) * line_height + padding
     canvas = Image.new("RGB", (sum(panel.width for panel in panels), height + band), "white")
     draw = ImageDraw.Draw(canvas)
     left = 0
-    for index, panel in enumerate(panels):
+    for panel, label_lines in zip(panels, lines):
         canvas.paste(panel, (left, band))
-        for row, line in enumerate(lines[index] if labels is not None else []):
+        for row, line in enumerate(label_lines):
             text_left, _, text_right, _ = draw.textbbox((0, 0), line, font=font)
             draw.text((left + (panel.width - (text_right - text_left)) / 2 - text_left, padding + row * line_height),
                       line, fill="black", font=font)

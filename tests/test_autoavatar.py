@@ -212,11 +212,11 @@ def test_prior_extremities_keep_head_hands_and_feet_at_the_prior(context16, smal
         return frame.features, avatar.sdf(frame, points), context16.extremity[context16.observers][indices]
 
     (features, sdf, neighbour_mask), (features0, sdf0, _) = evaluate(live), evaluate(untrained)
-    extremity = np.asarray(context16.extremity)
+    observer_extremity = np.asarray(context16.extremity)[np.asarray(context16.observers)]
     on, off = np.all(np.asarray(neighbour_mask) == 1.0, axis=1), np.all(np.asarray(neighbour_mask) == 0.0, axis=1)
     assert on.sum() > 20 and off.sum() > 20
-    np.testing.assert_allclose(features[:, -1], 1.0 - extremity[np.asarray(context16.observers)])
-    observers_on = extremity[np.asarray(context16.observers)] == 1.0
+    np.testing.assert_allclose(features[:, -1], 1.0 - observer_extremity)
+    observers_on = observer_extremity == 1.0
     np.testing.assert_allclose(features[observers_on, -2], features0[observers_on, -2], atol=1e-7)
     np.testing.assert_allclose(sdf[on], sdf0[on], atol=1e-6)
     moved = np.abs(np.asarray(sdf - sdf0))
