@@ -407,11 +407,10 @@ def with_body_prior(config: ModelConfig, decoded, distance, cosine, prior_featur
     prior's `body_distance` at (P,k) distances and cosines, with prior_features (P,k,1) the
     neighbours' offsets, or (P,k,2) with prior_extremities: the offsets and the weights of
     what is learned, which scale decoded as the prior blends them."""
-    width, growth = config.prior_width, config.prior_width_growth
-    prior = body_distance(distance, cosine, width, growth, prior_features[..., 0])
+    weights = prior_weights(distance, config.prior_width, config.prior_width_growth)
+    prior = jnp.sum(weights * (distance * cosine - prior_features[..., 0]), axis=-1)
     if config.prior_extremities:
-        # Faded as the prior blends its planes.
-        decoded = decoded * jnp.sum(prior_weights(distance, width, growth) * prior_features[..., 1], axis=-1)
+        decoded = decoded * jnp.sum(weights * prior_features[..., 1], axis=-1)
     return decoded + prior
 
 
