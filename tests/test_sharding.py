@@ -50,9 +50,13 @@ SCRIPT = textwrap.dedent("""
                                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))])
 
     differences = absolute_differences(states[1], states[2])
-    out["max_update_difference"] = float(differences.max())
+    updates = absolute_differences(states[1], initial.params)
     out["update_difference_p999"] = float(np.percentile(differences, 99.9))
-    out["max_update"] = float(absolute_differences(states[1], initial.params).max())
+    out["max_update"] = float(updates.max())
+    # Adam's first update is lr g / (|g| + eps): at least 0.99 lr where |g| > 99 eps = 1e-6.
+    clear = updates >= 0.99 * out["max_update"]
+    out["clear_fraction"] = float(clear.mean())
+    out["max_clear_update_difference"] = float(differences[clear].max())
     try:
         train_step(get_config("quick", method="pose", batch=3), 1, data_mesh(2))
     except ValueError as error:
@@ -97,11 +101,15 @@ def test_a_sharded_step_equals_the_single_device_step(two_devices):
     assert two_devices["finite_1"] and two_devices["finite_2"]
     assert two_devices["loss_1"] == pytest.approx(two_devices["loss_2"], rel=1e-5)
     # Adam's first update is lr g / (|g| + eps), about the learning rate (1e-4) for every
-    # parameter: all but one in a thousand agree to a few percent of it; the few where |g| is
-    # near eps amplify the rounding of the gradient's reduction, but never to a whole update.
+    # parameter whose gradient is well above eps (1e-8): there the two steps agree to a
+    # percent of it. Where |g| is near eps or below, the rounding of the gradient's reduction
+    # across devices can move the update by up to a whole one (a near-zero gradient's sign
+    # decides it), so those elements are held to the 99.9th percentile alone.
     assert two_devices["max_update"] == pytest.approx(1e-4, rel=0.01)
+    # 93 % of the parameters are such (near-zero gradients are the rest).
+    assert two_devices["clear_fraction"] > 0.5
+    assert two_devices["max_clear_update_difference"] < 0.01 * two_devices["max_update"]
     assert two_devices["update_difference_p999"] < 0.05 * two_devices["max_update"]
-    assert two_devices["max_update_difference"] < 0.5 * two_devices["max_update"]
     # The updated state is replicated over both devices, ready for the next step.
     assert two_devices["param_devices_2"] == [[0, 1]]
     assert two_devices["param_devices_1"] == [[0]]
