@@ -182,8 +182,11 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # weighted up (x50). The normal term keeps its weight (at 0.1 the surface term was bought
     # down by flattening the SDF at the scan: ||grad f|| 0.88 there), and the perturbations
     # are 1 cm, not 10, which puts the Eikonal term's points where the surface is (training
-    # split, docs/architecture.md). Stage 2 is over a quarter of the run, at 3e-5: long
-    # enough to move, on rollouts of 4 steps:
+    # split, docs/architecture.md). Stage 1 is 750 steps: a stage-1 step costs a third to a
+    # ninth of a stage-2 step, and from 250 steps to 750 Pose+dPose went from 2-5 % to 11-12 %
+    # below Pose at steps 1, 2 and 4 in extrapolation and Pose from behind the untrained
+    # body to below it at every step (the default run, docs/architecture.md). Stage 2 is 100
+    # steps at 3e-5, long enough to move, on rollouts of 4 steps:
     # trained on 2-step rollouts, the model's own errors compound (its surface shrank 0.25 mm a
     # step) and it fell behind its untrained start by step 4 (tuned on the training split).
     # The pose derivatives are read as per-second rates (x60 at 60 fps): at their own scale,
@@ -196,7 +199,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "data": dict(points=4096, frames=180),
         "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True, derivative_scale=60.0,
                       learned_retention=True, prior_extremities=True),
-        "train": dict(stage1_steps=250, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
+        "train": dict(stage1_steps=750, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
                       loss_weights=dict(surface=50.0, normal=1.0), perturbation_sigma=0.01,
                       stage1_points=(1024, 1024, 256),
                       stage2_points=(512, 512, 256), checkpoint_every=25, log_every=10),
