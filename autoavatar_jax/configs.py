@@ -182,13 +182,14 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # weighted up (x50). The normal term keeps its weight (at 0.1 the surface term was bought
     # down by flattening the SDF at the scan: ||grad f|| 0.88 there), and the perturbations
     # are 1 cm, not 10, which puts the Eikonal term's points where the surface is (training
-    # split, docs/architecture.md). Stage 1 is 750 steps: a stage-1 step costs a third to a
-    # ninth of a stage-2 step, and from 250 steps to 750 Pose+dPose went from 2-5 % to 11-12 %
-    # below Pose at steps 1, 2 and 4 in extrapolation and Pose from behind the untrained
-    # body to below it at every step (the default run, docs/architecture.md). Stage 2 is 100
-    # steps at 3e-5, long enough to move, on rollouts of 4 steps:
-    # trained on 2-step rollouts, the model's own errors compound (its surface shrank 0.25 mm a
-    # step) and it fell behind its untrained start by step 4 (tuned on the training split).
+    # split, docs/architecture.md). Stage 1 is 750 steps: a stage-1 step costs a third to an
+    # eighth of a stage-2 step, and from 250 steps to 750 Pose+dPose went from 3-4 % to 11-12 %
+    # below Pose at steps 1, 2 and 4 in extrapolation and Pose from within 3 % of the
+    # untrained body either way to below it at every step (the default run,
+    # docs/architecture.md). Stage 2 is 100 steps at 3e-5, long enough to move, on rollouts
+    # of 4 steps: trained on 2-step rollouts, the model's own errors compound (its surface
+    # shrank 0.25 mm a step) and it fell behind its untrained start by step 4 (tuned on the
+    # training split).
     # The pose derivatives are read as per-second rates (x60 at 60 fps): at their own scale,
     # ~1e-3 a frame, 350 steps left Pose+dPose 0.3-3 % behind Pose; as rates it is 4-6 %
     # below Pose at steps 1, 2 and 4 (training split), while a 10x learning rate made every
