@@ -296,11 +296,11 @@ def _pil_image(image) -> Image.Image:
     return Image.fromarray(array)
 
 
-def _wrapped(draw: ImageDraw.ImageDraw, text: str, font, width: float) -> list[str]:
+def _wrapped(text: str, font, width: float) -> list[str]:
     """text broken at spaces into lines no wider than width pixels (a word wider stays whole)."""
     lines = []
     for word in text.split():
-        if lines and draw.textlength(f"{lines[-1]} {word}", font=font) <= width:
+        if lines and font.getlength(f"{lines[-1]} {word}") <= width:
             lines[-1] = f"{lines[-1]} {word}"
         else:
             lines.append(word)
@@ -324,11 +324,10 @@ def side_by_side(images: Sequence[np.ndarray], labels: Sequence[str] | None = No
     font = ImageFont.load_default(size=font_size)
     padding = font_size // 3
     line_height = font.getbbox("Ag")[3] + padding
-    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
     if labels is None:
         lines, band = [[] for _ in panels], 0
     else:
-        lines = [_wrapped(measure, label, font, panel.width - 2 * padding) for label, panel in zip(labels, panels)]
+        lines = [_wrapped(label, font, panel.width - 2 * padding) for label, panel in zip(labels, panels)]
         band = max(len(label_lines) for label_lines in lines) * line_height + padding
     canvas = Image.new("RGB", (sum(panel.width for panel in panels), height + band), "white")
     draw = ImageDraw.Draw(canvas)

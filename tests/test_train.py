@@ -501,7 +501,7 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
 
 HOLD_DIRECTORY = """
 import sys, time
-from autoavatar_jax import configs, files
+from autoavatar_jax import files
 with files.owned_directory(sys.argv[1]):
     print("held", flush=True)
     time.sleep(600)
