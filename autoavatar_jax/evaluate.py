@@ -128,12 +128,16 @@ def frame_mesh(avatar: Avatar, frame: Frame, settings: EvaluationConfig) -> Mesh
                     lipschitz=settings.lipschitz)
 
 
-def height_errors(predicted, truth, h_min: float, h_max: float):
+def height_errors(predicted, truth, h_min: float, h_max: float, signed: bool = False):
     """Mean |predicted - truth| (K,) per step over the vertices where the ground truth found a
-    crossing (`heights.crossed`); predicted, truth (S,K,N). A cheap diagnostic beside the mesh
-    metrics."""
+    crossing (`heights.crossed`); predicted, truth (S,K,N). signed: the mean of predicted -
+    truth instead, the bias (negative where the predicted surface lies inside the scan's). A
+    cheap diagnostic beside the mesh metrics."""
     valid = crossed(truth, h_min, h_max)
-    return jnp.sum(jnp.abs(predicted - truth) * valid, axis=(0, 2)) / jnp.maximum(jnp.sum(valid, axis=(0, 2)), 1)
+    difference = predicted - truth
+    if not signed:
+        difference = jnp.abs(difference)
+    return jnp.sum(difference * valid, axis=(0, 2)) / jnp.maximum(jnp.sum(valid, axis=(0, 2)), 1)
 
 
 class ScanFractions:

@@ -7,11 +7,14 @@ A cheap stand-in for the mesh metrics while a model is being sized or tuned: eac
 out from every 20th frame of the splits (the paper's protocol on interpolation and
 extrapolation; `--splits train` tunes without looking at them), and every step's predicted
 surface is encoded as signed heights and compared with the cached ground-truth heights (mean
-absolute difference over the vertices where the scan has a crossing, mm), over all vertices
-and off head, hands and feet ("_off_extremities"). "body" is the same error for the fitted body
-itself (all heights zero), "hold" for the heights of the frame before each start held (0
-where they have no crossing). --untrained adds each run's untrained model (the one its
-training started from) as "<method>_untrained".
+absolute difference over the vertices where the scan has a crossing, mm), over all vertices,
+off head, hands and feet ("_off_extremities") and on the soft regions whose tissue moves
+("_soft", `softtissue.soft_vertices`). The "_bias_mm" entries are the signed mean difference
+(negative: the predicted surface lies inside the scan's), which shows a surface that sinks or
+swells step by step. "body" is the same error for the fitted body itself (all heights zero),
+"hold" for the heights of the frame before each start held (0 where they have no crossing).
+--untrained adds each run's untrained model (the one its training started from) as
+"<method>_untrained".
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.data.softtissue import soft_vertices
 from autoavatar_jax.evaluate import height_errors, reads_before, rollout_inputs, rollouts, start_frames
 from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.runs import load_run, untrained_avatar
@@ -47,9 +51,11 @@ def _mean_by_step(errors) -> dict:
 
 
 def split_errors(avatar, config, cache: Cache, split: str, horizon: int, max_starts: int) -> dict:
-    """{prediction + ('' | '_off_extremities'): {step: mm}} over `split`'s rollout starts."""
+    """{prediction + ('_mm' | '_bias_mm') + ('' | '_off_extremities' | '_soft'): {step: mm}}
+    over `split`'s rollout starts."""
     model = avatar.config
-    keep = np.asarray(avatar.context.extremity) < 0.5
+    regions = (("", slice(None)), ("_off_extremities", np.asarray(avatar.context.extremity) < 0.5),
+               ("_soft", soft_vertices(cache.body())))
     errors = {}
     for name, start, stop in cache.split(split):
         arrays = cache.arrays(name)
@@ -64,13 +70,14 @@ def split_errors(avatar, config, cache: Cache, split: str, horizon: int, max_sta
         truth = np.stack([heights[f : f + horizon] for f in firsts])
         held = heights[firsts - 1]
         held = np.where(crossed(held, model.h_min, model.h_max), held, 0.0)
-        candidates = {"height_error_mm": np.asarray(predicted), "body_mm": np.zeros_like(truth),
-                      "hold_mm": np.broadcast_to(held[:, None], truth.shape)}
+        candidates = {"predicted": np.asarray(predicted), "body": np.zeros_like(truth),
+                      "hold": np.broadcast_to(held[:, None], truth.shape)}
         for key, values in candidates.items():
-            for suffix, mask in (("", slice(None)), ("_off_extremities", keep)):
-                error = height_errors(jnp.asarray(values[..., mask]), jnp.asarray(truth[..., mask]),
-                                      model.h_min, model.h_max)
-                errors.setdefault(key + suffix, []).append(np.asarray(error) * 1000)
+            for suffix, mask in regions:
+                for measure, signed in (("_mm", False), ("_bias_mm", True)):
+                    error = height_errors(jnp.asarray(values[..., mask]), jnp.asarray(truth[..., mask]),
+                                          model.h_min, model.h_max, signed=signed)
+                    errors.setdefault(key + measure + suffix, []).append(np.asarray(error) * 1000)
     return {key: _mean_by_step(values) for key, values in errors.items()}
 
 

@@ -154,8 +154,9 @@ def test_height_errors_skip_lines_without_a_crossing():
     """The line at h_min and the one inside throughout (in the last sample interval) are no
     surface to compare with."""
     truth = jnp.array([[[0.01, -0.02, 0.0, 0.08, 0.06]]])
-    predicted = jnp.array([[[0.012, 0.05, 0.003, 0.0, 0.0]]])
-    np.testing.assert_allclose(height_errors(predicted, truth, -0.02, 0.08), [0.0025])
+    predicted = jnp.array([[[0.008, 0.05, 0.003, 0.0, 0.0]]])
+    np.testing.assert_allclose(height_errors(predicted, truth, -0.02, 0.08), [0.0025], rtol=1e-6)
+    np.testing.assert_allclose(height_errors(predicted, truth, -0.02, 0.08, signed=True), [0.0005], atol=1e-9)
 
 
 def _records(sequence, start, distances, volumes):
