@@ -267,9 +267,17 @@ def _flat(tree, prefix: str = "") -> dict:
     return {prefix[:-1]: tree}
 
 
+def changed_fields(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
+    """The dotted paths of the leaves in which two JSON records (nested dicts) differ, sorted;
+    fields whose last name is in `ignore` may differ."""
+    old, new = _flat(old), _flat(new)
+    return [key for key in sorted(set(old) | set(new))
+            if old.get(key) != new.get(key) and key.rsplit(".", 1)[-1] not in ignore]
+
+
 def record_differences(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
     """'field: old there, new now' for every leaf in which two JSON records (nested dicts)
-    differ, named by their dotted path; fields whose last name is in `ignore` may differ."""
-    old, new = _flat(old), _flat(new)
-    return [f"{key}: {old.get(key)!r} there, {new.get(key)!r} now" for key in sorted(set(old) | set(new))
-            if old.get(key) != new.get(key) and key.rsplit(".", 1)[-1] not in ignore]
+    differ, named by their dotted path (`changed_fields`)."""
+    old_leaves, new_leaves = _flat(old), _flat(new)
+    return [f"{key}: {old_leaves.get(key)!r} there, {new_leaves.get(key)!r} now"
+            for key in changed_fields(old, new, ignore)]

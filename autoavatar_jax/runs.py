@@ -194,8 +194,13 @@ def run_record(config: ExperimentConfig, cache: Cache) -> dict:
 
 
 def _differences(recorded: dict, record: dict, extend: bool, latest_step: int | None) -> list[str]:
-    """Why `record` may not continue the run recorded as `recorded` ([] when it may)."""
-    differences = record_differences(recorded.get("config", {}), record["config"], ignore=EXTENDABLE)
+    """Why `record` may not continue the run recorded as `recorded` ([] when it may). The
+    evaluation settings may differ: training never reads them."""
+    def trained(config: dict) -> dict:
+        return {section: fields for section, fields in config.items() if section != "evaluation"}
+
+    differences = record_differences(trained(recorded.get("config", {})), trained(record["config"]),
+                                     ignore=EXTENDABLE)
     if recorded.get("body_sha256") != record["body_sha256"]:
         differences.append("body model: the run was trained on another body model")
     old, new = recorded.get("config", {}).get("train", {}), record["config"]["train"]

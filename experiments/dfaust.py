@@ -6,7 +6,8 @@ the built-in synthetic subject 90001 is generated under --out; with --data-root 
 DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped on a re-run;
 --resume continues an interrupted training. OUT holds:
 
-    experiment.json            the configuration (a re-run with another one is refused)
+    experiment.json            the configuration (a re-run with another one is refused; --force
+                               remakes what the change makes stale)
     data/, cache-<preset>/     the synthetic subject (if generated) and the preprocessing cache
     train/<method>/            training runs (python -m autoavatar_jax.train layout)
     eval/<method>.json         per-method scores; eval/<method>-meshes.npz meshes for renders
@@ -20,6 +21,7 @@ DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
 import sys
 import time
@@ -31,7 +33,7 @@ from tqdm import tqdm
 
 from autoavatar_jax import files
 from autoavatar_jax.body.model import pose_body
-from autoavatar_jax.configs import ExperimentConfig, get_config, record_differences
+from autoavatar_jax.configs import ExperimentConfig, changed_fields, get_config, record_differences
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.prepare import prepare_cache
@@ -68,7 +70,8 @@ def parse_args(argv=None):
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/dfaust-<subject>)")
     parser.add_argument("--resume", action="store_true", help="continue interrupted trainings")
     parser.add_argument("--force", action="store_true",
-                        help="start over in an --out made with another configuration")
+                        help="use an --out made with another configuration, remaking what the change makes "
+                             "stale (an evaluation setting keeps the trainings)")
     parser.add_argument("--frames", type=int, default=None,
                         help="cap synthetic sequences at N frames (data.frames; quick 180, which gives 6 "
                              "interpolation and 7 extrapolation starts of full 30-step rollouts)")
@@ -165,22 +168,65 @@ def _point_counts(text: str | None, flag: str) -> tuple[int, int, int] | None:
     return tuple(counts)
 
 
+# The fields of OUT/experiment.json that the synthetic data and the cache are made from; they
+# check their own records (the generator per sequence, `prepare_cache` its settings), so they
+# are remade where these changed and kept otherwise.
+DATA_FIELDS = ("subject", "data_root", "config.preset", "config.data.", "config.model.h_min", "config.model.h_max")
+
+
+def stale_outputs(changed) -> tuple[str, ...]:
+    """The entries of OUT (train, eval, renders) that a record differing in `changed` (dotted
+    paths, `configs.changed_fields`) makes stale: evaluation settings only the scores and
+    renders, anything else the trainings too."""
+    if not changed:
+        return ()
+    if all(key.startswith("config.evaluation.") for key in changed):
+        return ("eval", "renders")
+    return ("train", "eval", "renders")
+
+
 def _claim(out: Path, record: dict, force: bool) -> None:
     """Records the configuration in OUT/experiment.json; refuses another one unless force,
-    which deletes what was made with it."""
+    which deletes what the changed fields make stale (`stale_outputs`) and keeps the rest: a
+    new evaluation setting keeps the trainings, and the data and cache are remade only where
+    their own settings changed."""
     path = out / "experiment.json"
     if path.exists():
-        differences = record_differences(files.read_json(path), record)
-        if differences and not force:
+        old = files.read_json(path)
+        changed = changed_fields(old, record)
+        stale = stale_outputs(changed)
+        if stale and not force:
+            differences = record_differences(old, record)
             raise ValueError(f"{out} holds an experiment with another configuration ({'; '.join(differences)}); "
-                             "pass --force to start over there, or choose another --out")
-        if differences:
-            for name in ("train", "eval", "renders", "data"):
+                             f"pass --force to remake {', '.join(stale)} there (the rest is kept), "
+                             "or choose another --out")
+        if stale:
+            data_changed = any(key.startswith(DATA_FIELDS) for key in changed)
+            if any(key in ("subject", "data_root") for key in changed):
+                stale += ("data",)
+            for name in stale:
                 shutil.rmtree(out / name, ignore_errors=True)
-            (out / "timings.json").unlink(missing_ok=True)
-            for stale in out.glob("cache-*"):
-                shutil.rmtree(stale, ignore_errors=True)
+            # A cache of another preset is one this experiment no longer reads.
+            for other in out.glob("cache-*"):
+                if other.name != f"cache-{record['config']['preset']}":
+                    shutil.rmtree(other, ignore_errors=True)
+            print(f"--force: another configuration ({', '.join(changed)}); removed {', '.join(stale)} from {out}",
+                  flush=True)
+            timings_path = out / "timings.json"
+            if timings_path.exists():
+                kept = {stage: seconds for stage, seconds in files.read_json(timings_path).items()
+                        if not _stale_timing(stage, stale, data_changed)}
+                files.write_json(timings_path, kept)
     files.write_json(path, record)
+
+
+def _stale_timing(stage: str, stale: tuple, data_changed: bool) -> bool:
+    """Whether a timings.json entry belongs to a stage that will run again."""
+    if stage in ("data", "preprocessing"):
+        return data_changed
+    if stage.startswith("training "):
+        return "train" in stale
+    return "eval" in stale
 
 
 def run(args) -> int:
@@ -299,7 +345,8 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
     """Scores one trained method on both sets (`_evaluate_avatar`)."""
     run_dir = out / "train" / config.model.method
     avatar, trained = load_run(run_dir, cache)
-    if trained != config:
+    # The run records the evaluation settings it was trained beside; this experiment's apply.
+    if dataclasses.replace(trained, evaluation=config.evaluation) != config:
         raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
                          "pass --force to start over")
     _evaluate_avatar(cache, out, config.model.method, avatar, config.evaluation, scan_fractions, show, devices)

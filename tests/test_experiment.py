@@ -256,6 +256,54 @@ def test_another_configuration_is_refused(tiny_experiment, tiny_subject, experim
     assert "another configuration" in error and "mesh_resolution" in error and "--force" in error
 
 
+def test_force_remakes_only_what_the_change_makes_stale(tmp_path, capsys):
+    out = tmp_path / "out"
+    record = {"subject": "90001", "data_root": None,
+              "config": {"preset": "quick", "data": {"frames": 180}, "model": {"h_min": -0.02, "method": "ours"},
+                         "train": {"stage1_steps": 750}, "evaluation": {"every": 20}}}
+
+    def made_with(record):
+        for entry in ("train/ours", "eval", "renders", "data/DFaust_67", "cache-quick", "cache-paper"):
+            (out / entry).mkdir(parents=True, exist_ok=True)
+        files.write_json(out / "experiment.json", record)
+        files.write_json(out / "timings.json", {"data": 1.0, "preprocessing": 2.0, "training ours": 3.0,
+                                                "evaluation ours": 4.0, "report": 5.0})
+
+    def changed(section, **fields):
+        new = json.loads(json.dumps(record))
+        (new["config"][section] if section else new).update(fields)
+        return new
+
+    def left():
+        kept = {entry for entry in ("train", "eval", "renders", "data", "cache-quick", "cache-paper")
+                if (out / entry).exists()}
+        return kept, set(files.read_json(out / "timings.json"))
+
+    made_with(record)
+    with pytest.raises(ValueError, match=r"evaluation.every: 20 there, 10 now.*--force to remake eval, renders"):
+        dfaust._claim(out, changed("evaluation", every=10), force=False)
+    assert files.read_json(out / "experiment.json") == record  # refused: nothing touched
+    dfaust._claim(out, record, force=False)  # the same configuration claims it as it is
+    assert left()[0] == {"train", "eval", "renders", "data", "cache-quick", "cache-paper"}
+
+    dfaust._claim(out, changed("evaluation", every=10), force=True)
+    assert left() == ({"train", "data", "cache-quick"}, {"data", "preprocessing", "training ours"})
+    assert files.read_json(out / "experiment.json") == changed("evaluation", every=10)
+    assert "removed eval, renders" in capsys.readouterr().out
+
+    made_with(record)
+    dfaust._claim(out, changed("train", stage1_steps=100), force=True)
+    assert left() == ({"data", "cache-quick"}, {"data", "preprocessing"})
+
+    made_with(record)
+    dfaust._claim(out, changed("model", h_min=-0.03), force=True)
+    assert left() == ({"data", "cache-quick"}, set())  # the cache remakes itself for a new height range
+
+    made_with(record)
+    dfaust._claim(out, changed(None, data_root="/elsewhere"), force=True)
+    assert left() == ({"cache-quick"}, set())
+
+
 def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):
     assert dfaust.main(["--methods", "ours,snarf", "--out", str(tmp_path / "a")]) == 2
     assert "snarf" in capsys.readouterr().err

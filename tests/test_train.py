@@ -295,6 +295,11 @@ def test_refuses_another_configuration(tmp_path, tiny_cache, data):
     with pytest.raises(ValueError, match="train.seed: 0 there, 1 now"):
         train(tiny_cache, run, with_train(TINY, seed=1), resume=True, show_progress=False, data=data)
     assert RunDir(run).config() == TINY  # the refused calls left the record alone
+    # Training never reads the evaluation settings: a resume with others is the same run.
+    other_evaluation = dataclasses.replace(TINY, evaluation=dataclasses.replace(TINY.evaluation, every=7))
+    train(tiny_cache, run, other_evaluation, resume=True, show_progress=False, data=data, max_steps=1,
+          tensorboard=False)
+    assert RunDir(run).config() == other_evaluation and RunDir(run).latest_step() == 2
     (run / "config.json").unlink()
     with pytest.raises(ValueError, match="holds checkpoints but no config.json"):
         train(tiny_cache, run, TINY, show_progress=False, data=data)
