@@ -168,9 +168,9 @@ def _point_counts(text: str | None, flag: str) -> tuple[int, int, int] | None:
     return tuple(counts)
 
 
-# The fields of OUT/experiment.json that the synthetic data and the cache are made from; they
-# check their own records (the generator per sequence, `prepare_cache` its settings), so they
-# are remade where these changed and kept otherwise.
+# The fields of OUT/experiment.json that the synthetic data and the cache are made from. The
+# generator checks its own records per sequence; the cache is remade (force) only where these
+# changed.
 DATA_FIELDS = ("subject", "data_root", "config.preset", "config.data.", "config.model.h_min", "config.model.h_max")
 
 
@@ -185,23 +185,25 @@ def stale_outputs(changed) -> tuple[str, ...]:
     return ("train", "eval", "renders")
 
 
-def _claim(out: Path, record: dict, force: bool) -> None:
+def _claim(out: Path, record: dict, force: bool) -> bool:
     """Records the configuration in OUT/experiment.json; refuses another one unless force,
     which deletes what the changed fields make stale (`stale_outputs`) and keeps the rest: a
-    new evaluation setting keeps the trainings, and the data and cache are remade only where
-    their own settings changed."""
+    new evaluation setting keeps the trainings. Returns whether the data and the cache may be
+    remade (no earlier configuration, or one whose `DATA_FIELDS` differ): only then does
+    force reach `prepare_cache`, which deletes the cache it is given."""
     path = out / "experiment.json"
+    data_changed = True
     if path.exists():
         old = files.read_json(path)
         changed = changed_fields(old, record)
         stale = stale_outputs(changed)
+        data_changed = any(key.startswith(DATA_FIELDS) for key in changed)
         if stale and not force:
             differences = record_differences(old, record)
             raise ValueError(f"{out} holds an experiment with another configuration ({'; '.join(differences)}); "
                              f"pass --force to remake {', '.join(stale)} there (the rest is kept), "
                              "or choose another --out")
         if stale:
-            data_changed = any(key.startswith(DATA_FIELDS) for key in changed)
             if any(key in ("subject", "data_root") for key in changed):
                 stale += ("data",)
             for name in stale:
@@ -218,6 +220,7 @@ def _claim(out: Path, record: dict, force: bool) -> None:
                         if not _stale_timing(stage, stale, data_changed)}
                 files.write_json(timings_path, kept)
     files.write_json(path, record)
+    return data_changed
 
 
 def _stale_timing(stage: str, stale: tuple, data_changed: bool) -> bool:
@@ -243,7 +246,7 @@ def run(args) -> int:
 
 def _run_owned(args, out: Path, methods: list[str], subject: str, config: ExperimentConfig) -> int:
     record = _record(args, subject, config)
-    _claim(out, record, args.force)
+    remake_data = _claim(out, record, args.force)
     show = not args.quiet
     timings_path = out / "timings.json"
     timings = files.read_json(timings_path) if timings_path.exists() else {}
@@ -271,7 +274,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     started = time.perf_counter()
     cache_dir = out / f"cache-{args.preset}"
     print(f"[2/{NUM_STAGES}] preprocessing into {cache_dir}", flush=True)
-    prepare_cache(data_root, subject, cache_dir, config, show_progress=show, force=args.force)
+    prepare_cache(data_root, subject, cache_dir, config, show_progress=show, force=args.force and remake_data)
     cache = Cache(cache_dir)
     frames = sum(s["frames"] for s in cache.sequences.values())
     print(f"      {len(cache.sequences)} sequences, {frames} frames")

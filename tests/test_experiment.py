@@ -279,28 +279,29 @@ def test_force_remakes_only_what_the_change_makes_stale(tmp_path, capsys):
                 if (out / entry).exists()}
         return kept, set(files.read_json(out / "timings.json"))
 
+    assert dfaust._claim(tmp_path / "fresh", record, force=False)  # nothing to keep
     made_with(record)
     with pytest.raises(ValueError, match=r"evaluation.every: 20 there, 10 now.*--force to remake eval, renders"):
         dfaust._claim(out, changed("evaluation", every=10), force=False)
     assert files.read_json(out / "experiment.json") == record  # refused: nothing touched
-    dfaust._claim(out, record, force=False)  # the same configuration claims it as it is
+    assert not dfaust._claim(out, record, force=False)  # the same configuration claims it as it is
     assert left()[0] == {"train", "eval", "renders", "data", "cache-quick", "cache-paper"}
 
-    dfaust._claim(out, changed("evaluation", every=10), force=True)
+    assert not dfaust._claim(out, changed("evaluation", every=10), force=True)  # the cache is kept as it is
     assert left() == ({"train", "data", "cache-quick"}, {"data", "preprocessing", "training ours"})
     assert files.read_json(out / "experiment.json") == changed("evaluation", every=10)
     assert "removed eval, renders" in capsys.readouterr().out
 
     made_with(record)
-    dfaust._claim(out, changed("train", stage1_steps=100), force=True)
+    assert not dfaust._claim(out, changed("train", stage1_steps=100), force=True)
     assert left() == ({"data", "cache-quick"}, {"data", "preprocessing"})
 
     made_with(record)
-    dfaust._claim(out, changed("model", h_min=-0.03), force=True)
-    assert left() == ({"data", "cache-quick"}, set())  # the cache remakes itself for a new height range
+    assert dfaust._claim(out, changed("model", h_min=-0.03), force=True)  # the cache is remade for it
+    assert left() == ({"data", "cache-quick"}, set())
 
     made_with(record)
-    dfaust._claim(out, changed(None, data_root="/elsewhere"), force=True)
+    assert dfaust._claim(out, changed(None, data_root="/elsewhere"), force=True)
     assert left() == ({"cache-quick"}, set())
 
 
