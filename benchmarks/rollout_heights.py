@@ -11,10 +11,10 @@ absolute difference over the vertices where the scan has a crossing, mm), over a
 off head, hands and feet ("_off_extremities") and on the soft regions whose tissue moves
 ("_soft", `softtissue.soft_vertices`). The "_bias_mm" entries are the signed mean difference
 (negative: the predicted surface lies inside the scan's), which shows a surface that sinks or
-swells step by step. "body" is the same error for the fitted body itself (all heights zero),
-"hold" for the heights of the frame before each start held (0 where they have no crossing).
---untrained adds each run's untrained model (the one its training started from) as
-"<method>_untrained".
+swells step by step. "predicted" is the run's own rollout, "body" the same error for the
+fitted body itself (all heights zero), "hold" for the heights of the frame before each start
+held (0 where they have no crossing). --untrained adds each run's untrained model (the one
+its training started from) as "<method>_untrained".
 """
 
 from __future__ import annotations
