@@ -267,6 +267,13 @@ def _flat(tree, prefix: str = "") -> dict:
     return {prefix[:-1]: tree}
 
 
+def trained_part(record: dict) -> dict:
+    """A configuration's JSON record (`ExperimentConfig.to_json`) without its evaluation
+    section, which training never reads: a run trained beside one set of evaluation settings
+    resumes, and is scored, beside another."""
+    return {section: fields for section, fields in record.items() if section != "evaluation"}
+
+
 def changed_fields(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
     """The dotted paths of the leaves in which two JSON records (nested dicts) differ, sorted;
     fields whose last name is in `ignore` may differ."""

@@ -26,7 +26,7 @@ import optax
 import orbax.checkpoint as ocp
 
 from autoavatar_jax import files
-from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, record_differences
+from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, record_differences, trained_part
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.model.autoavatar import AutoAvatar, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar
@@ -195,11 +195,8 @@ def run_record(config: ExperimentConfig, cache: Cache) -> dict:
 
 def _differences(recorded: dict, record: dict, extend: bool, latest_step: int | None) -> list[str]:
     """Why `record` may not continue the run recorded as `recorded` ([] when it may). The
-    evaluation settings may differ: training never reads them."""
-    def trained(config: dict) -> dict:
-        return {section: fields for section, fields in config.items() if section != "evaluation"}
-
-    differences = record_differences(trained(recorded.get("config", {})), trained(record["config"]),
+    evaluation settings may differ (`configs.trained_part`)."""
+    differences = record_differences(trained_part(recorded.get("config", {})), trained_part(record["config"]),
                                      ignore=EXTENDABLE)
     if recorded.get("body_sha256") != record["body_sha256"]:
         differences.append("body model: the run was trained on another body model")

@@ -21,7 +21,6 @@ DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped o
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shutil
 import sys
 import time
@@ -33,7 +32,7 @@ from tqdm import tqdm
 
 from autoavatar_jax import files
 from autoavatar_jax.body.model import pose_body
-from autoavatar_jax.configs import ExperimentConfig, changed_fields, get_config, record_differences
+from autoavatar_jax.configs import ExperimentConfig, changed_fields, get_config, record_differences, trained_part
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.prepare import prepare_cache
@@ -168,9 +167,9 @@ def _point_counts(text: str | None, flag: str) -> tuple[int, int, int] | None:
     return tuple(counts)
 
 
-# The fields of OUT/experiment.json that the synthetic data and the cache are made from. The
-# generator checks its own records per sequence; the cache is remade (force) only where these
-# changed.
+# The fields of OUT/experiment.json that the synthetic data and the cache are made from: a
+# change elsewhere keeps the data and preprocessing times. The generator and `prepare_cache`
+# check their own records, and remake only what another setting makes stale.
 DATA_FIELDS = ("subject", "data_root", "config.preset", "config.data.", "config.model.h_min", "config.model.h_max")
 
 
@@ -185,14 +184,12 @@ def stale_outputs(changed) -> tuple[str, ...]:
     return ("train", "eval", "renders")
 
 
-def _claim(out: Path, record: dict, force: bool) -> bool:
+def _claim(out: Path, record: dict, force: bool) -> None:
     """Records the configuration in OUT/experiment.json; refuses another one unless force,
     which deletes what the changed fields make stale (`stale_outputs`) and keeps the rest: a
-    new evaluation setting keeps the trainings. Returns whether the data and the cache may be
-    remade (no earlier configuration, or one whose `DATA_FIELDS` differ): only then does
-    force reach `prepare_cache`, which deletes the cache it is given."""
+    new evaluation setting keeps the trainings, and the data and the cache are left to check
+    themselves."""
     path = out / "experiment.json"
-    data_changed = True
     if path.exists():
         old = files.read_json(path)
         changed = changed_fields(old, record)
@@ -220,7 +217,6 @@ def _claim(out: Path, record: dict, force: bool) -> bool:
                         if not _stale_timing(stage, stale, data_changed)}
                 files.write_json(timings_path, kept)
     files.write_json(path, record)
-    return data_changed
 
 
 def _stale_timing(stage: str, stale: tuple, data_changed: bool) -> bool:
@@ -246,7 +242,7 @@ def run(args) -> int:
 
 def _run_owned(args, out: Path, methods: list[str], subject: str, config: ExperimentConfig) -> int:
     record = _record(args, subject, config)
-    remake_data = _claim(out, record, args.force)
+    _claim(out, record, args.force)
     show = not args.quiet
     timings_path = out / "timings.json"
     timings = files.read_json(timings_path) if timings_path.exists() else {}
@@ -274,7 +270,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     started = time.perf_counter()
     cache_dir = out / f"cache-{args.preset}"
     print(f"[2/{NUM_STAGES}] preprocessing into {cache_dir}", flush=True)
-    prepare_cache(data_root, subject, cache_dir, config, show_progress=show, force=args.force and remake_data)
+    prepare_cache(data_root, subject, cache_dir, config, show_progress=show, force=args.force)
     cache = Cache(cache_dir)
     frames = sum(s["frames"] for s in cache.sequences.values())
     print(f"      {len(cache.sequences)} sequences, {frames} frames")
@@ -349,7 +345,7 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
     run_dir = out / "train" / config.model.method
     avatar, trained = load_run(run_dir, cache)
     # The run records the evaluation settings it was trained beside; this experiment's apply.
-    if dataclasses.replace(trained, evaluation=config.evaluation) != config:
+    if trained_part(trained.to_json()) != trained_part(config.to_json()):
         raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
                          "pass --force to start over")
     _evaluate_avatar(cache, out, config.model.method, avatar, config.evaluation, scan_fractions, show, devices)

@@ -9,6 +9,8 @@ import pytest
 import trimesh
 
 from autoavatar_jax import files
+from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.runs import load_run
 from experiments import dfaust, report
 
 from helpers import count_writes
@@ -256,6 +258,14 @@ def test_another_configuration_is_refused(tiny_experiment, tiny_subject, experim
     assert "another configuration" in error and "mesh_resolution" in error and "--force" in error
 
 
+def test_scoring_refuses_a_run_trained_with_another_configuration(tiny_experiment):
+    cache = Cache(tiny_experiment / "cache-quick")
+    _, trained = load_run(tiny_experiment / "train" / "pose", cache)
+    other = dataclasses.replace(trained, train=dataclasses.replace(trained.train, seed=trained.train.seed + 1))
+    with pytest.raises(ValueError, match=r"train/pose was trained with another configuration.*--force"):
+        dfaust._evaluate_method(cache, tiny_experiment, other, scan_fractions=None, show=False)
+
+
 def test_force_remakes_only_what_the_change_makes_stale(tmp_path, capsys):
     out = tmp_path / "out"
     record = {"subject": "90001", "data_root": None,
@@ -279,29 +289,30 @@ def test_force_remakes_only_what_the_change_makes_stale(tmp_path, capsys):
                 if (out / entry).exists()}
         return kept, set(files.read_json(out / "timings.json"))
 
-    assert dfaust._claim(tmp_path / "fresh", record, force=False)  # nothing to keep
+    dfaust._claim(tmp_path / "fresh", record, force=False)
+    assert files.read_json(tmp_path / "fresh" / "experiment.json") == record
     made_with(record)
     with pytest.raises(ValueError, match=r"evaluation.every: 20 there, 10 now.*--force to remake eval, renders"):
         dfaust._claim(out, changed("evaluation", every=10), force=False)
     assert files.read_json(out / "experiment.json") == record  # refused: nothing touched
-    assert not dfaust._claim(out, record, force=False)  # the same configuration claims it as it is
+    dfaust._claim(out, record, force=False)  # the same configuration claims it as it is
     assert left()[0] == {"train", "eval", "renders", "data", "cache-quick", "cache-paper"}
 
-    assert not dfaust._claim(out, changed("evaluation", every=10), force=True)  # the cache is kept as it is
+    dfaust._claim(out, changed("evaluation", every=10), force=True)
     assert left() == ({"train", "data", "cache-quick"}, {"data", "preprocessing", "training ours"})
     assert files.read_json(out / "experiment.json") == changed("evaluation", every=10)
     assert "removed eval, renders" in capsys.readouterr().out
 
     made_with(record)
-    assert not dfaust._claim(out, changed("train", stage1_steps=100), force=True)
+    dfaust._claim(out, changed("train", stage1_steps=100), force=True)
     assert left() == ({"data", "cache-quick"}, {"data", "preprocessing"})
 
     made_with(record)
-    assert dfaust._claim(out, changed("model", h_min=-0.03), force=True)  # the cache is remade for it
+    dfaust._claim(out, changed("model", h_min=-0.03), force=True)
     assert left() == ({"data", "cache-quick"}, set())
 
     made_with(record)
-    assert dfaust._claim(out, changed(None, data_root="/elsewhere"), force=True)
+    dfaust._claim(out, changed(None, data_root="/elsewhere"), force=True)
     assert left() == ({"cache-quick"}, set())
 
 

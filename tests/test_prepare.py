@@ -455,8 +455,11 @@ def test_refuses_a_cache_made_with_other_settings(subject, tmp_path, monkeypatch
             json.dump(record, f)
         with pytest.raises(ValueError, match=re.escape(name) + ".*--force"):
             prepare.prepare_cache(root, SUBJECT, edited, show_progress=False)
-    # The refusals touched nothing.
+    # The refusals touched nothing, and --force keeps a cache of the same settings as it is.
     assert files_under(copy) == files_under(cache)
+    kept = count_writes(monkeypatch, files)
+    prepare.prepare_cache(root, SUBJECT, copy, show_progress=False, force=True)
+    assert kept == [] and files_under(copy) == files_under(cache)
     # --force starts over, and gets the same cache: settings first, then the body copy, the
     # sequences, and the manifest last.
     writes = count_writes(monkeypatch, files)

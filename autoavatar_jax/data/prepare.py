@@ -354,21 +354,21 @@ def _refuse_foreign(out: str) -> None:
 
 def _claim(out: str, identity: dict, force: bool) -> None:
     """Makes `out` this run's cache: refuses one made for other settings unless force (which
-    deletes it), refuses a non-empty folder that is not a cache, writes settings.json."""
+    deletes it; a cache of these settings is kept and completed either way), refuses a
+    non-empty folder that is not a cache, writes settings.json."""
     _refuse_foreign(out)
     records = [os.path.join(out, n) for n in (MANIFEST, SETTINGS)]
-    records = [p for p in records if os.path.isfile(p)]
-    if force and records:
+    differences = [(path, difference) for path in records if os.path.isfile(path)
+                   if (difference := _difference(files.read_json(path), identity))]
+    if differences and force:
         _delete_cache(out)
-        records = []
-    for path in records:
-        difference = _difference(files.read_json(path), identity)
-        if difference:
-            raise ValueError(
-                f"{out} was prepared with other settings ({os.path.basename(path)}): "
-                f"{difference}; pass --force (force=True) to delete it and start over, or "
-                "choose another --out"
-            )
+    elif differences:
+        path, difference = differences[0]
+        raise ValueError(
+            f"{out} was prepared with other settings ({os.path.basename(path)}): "
+            f"{difference}; pass --force (force=True) to delete it and start over, or "
+            "choose another --out"
+        )
     os.makedirs(out, exist_ok=True)
     files.remove_temporaries(out)
     if not os.path.isfile(os.path.join(out, SETTINGS)):
@@ -532,10 +532,10 @@ def prepare_cache(
     folder; config: an ExperimentConfig or a preset name (`configs.get_config`), whose data
     section and height range (model.h_min, model.h_max) it is prepared with; split_like: a
     subject whose paper split to use (see `formats.paper_split`); force: delete a cache made
-    with other settings instead of refusing it. Per sequence the cache holds poses (T,75),
-    heights (T,N), points and normals (T,P,3) and the simplified scans (layout in
-    `data.cache`). Finished frames and sequences are kept, so a re-run resumes; the manifest
-    is written last.
+    with other settings instead of refusing it (one of these settings is kept). Per sequence
+    the cache holds poses (T,75), heights (T,N), points and normals (T,P,3) and the simplified
+    scans (layout in `data.cache`). Finished frames and sequences are kept, so a re-run
+    resumes; the manifest is written last.
     """
     config = get_config(config) if isinstance(config, str) else config
     data_root = os.path.abspath(os.fspath(data_root))
