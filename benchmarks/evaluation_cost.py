@@ -5,11 +5,11 @@ python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_l
 
 For the first start of an evaluation sequence: the 30-step rollout (which keeps every step's
 Frame, so what follows decodes only; with a warm bracket also the same rollout re-encoded
-with the full bracket, and how far the two rollouts' heights differ), one marching-cubes mesh
-(and its queries against the dense grid), one inside test of the prediction at the cube points
-around every registration vertex, the scan's inside fractions of one frame, and one
-scan-to-prediction distance. Each is timed after a warm-up call (compile excluded; the compile
-time of the first call is reported apart).
+with the full bracket, and how far the two rollouts' heights differ on the lines crossed in
+both), one marching-cubes mesh (and its queries against the dense grid), one inside test of
+the prediction at the cube points around every registration vertex, the scan's inside
+fractions of one frame, and one scan-to-prediction distance. Each is timed after a warm-up
+call (compile excluded; the compile time of the first call is reported apart).
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from autoavatar_jax.evaluate import (
     start_frames,
 )
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
+from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.runs import RunDir, load_run
 
 
@@ -85,11 +86,23 @@ def main():
               "rollout_30_steps_s": rollout_seconds, "rollout_first_call_s": rollout_first}
     if settings.warm_bracket > 0 and config.uses_heights:
         cold, _, cold_seconds = _timed(lambda: rollouts(avatar, inputs, 0.0), args.repeats)
-        difference = np.abs(np.asarray(result.heights) - np.asarray(cold.heights)) * 1000
+        warm, full = np.asarray(result.heights), np.asarray(cold.heights)
+        # A line without a crossing carries a placeholder height (h_min, or near h_max), not a
+        # surface, and the rollout reads it as the body: only lines crossed in both compare.
+        warm_crossed = np.asarray(crossed(warm, config.h_min, config.h_max))
+        full_crossed = np.asarray(crossed(full, config.h_min, config.h_max))
+        both = warm_crossed & full_crossed
+        difference = np.where(both, np.abs(warm - full) * 1000, 0.0)
+        over = (difference[0] > 0.1).sum(axis=-1)
         report.update(rollout_30_steps_full_bracket_s=cold_seconds,
-                      warm_minus_full_bracket_heights_mm={"mean": round(float(difference.mean()), 5),
-                                                          "max": round(float(difference.max()), 3),
-                                                          "mean_at_step_30": round(float(difference[0, -1].mean()), 5)})
+                      warm_minus_full_bracket_heights_mm={
+                          "mean": round(float(difference[both].mean()), 5),
+                          "max": round(float(difference.max()), 3),
+                          "mean_at_step_30": round(float(difference[0, -1][both[0, -1]].mean()), 5),
+                          "lines_crossed_in_both": round(float(both.mean()), 4),
+                          "lines_over_0.1mm_per_step": [int(over.min()), int(over.max())],
+                          "lines_crossed_in_one_only_per_step": int((warm_crossed != full_crossed)[0].sum(-1).max()),
+                      })
 
     frame = frame_at(result, 0, 8)
     mesh, mesh_first, mesh_seconds = _timed(lambda: frame_mesh(avatar, frame, settings), args.repeats)
