@@ -1,9 +1,9 @@
 """What one evaluation start costs, component by component, as JSON.
 
 python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_leg_jump]
-    [--mesh-resolution 128] [--repeats 2] [--warm-bracket METRES]
+    [--mesh-resolution 128] [--repeats 2] [--warm-bracket METRES] [--horizon 30]
 
-For the first start of an evaluation sequence: the 30-step rollout (which keeps every step's
+For the first start of an evaluation sequence: the rollout to the horizon (which keeps every step's
 Frame, so what follows decodes only; with a warm bracket also the same rollout re-encoded
 with the full bracket, and how far the two rollouts' heights differ on the lines crossed in
 both), one marching-cubes mesh (and its queries against the dense grid), one inside test of
@@ -64,6 +64,7 @@ def main():
     parser.add_argument("--sequence", default="one_leg_jump")
     parser.add_argument("--mesh-resolution", type=int, default=128)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--horizon", type=int, default=30, help="rollout steps (the paper's 30)")
     parser.add_argument("--warm-bracket", type=float, default=None,
                         help="metres; 0 re-encodes with the full bracket (default: the run's evaluation setting)")
     add_allocator_flag(parser)
@@ -72,18 +73,22 @@ def main():
     avatar, run_config = load_run(args.run, cache)
     config = avatar.config
     settings = dataclasses.replace(run_config.evaluation, mesh_resolution=args.mesh_resolution,
-                                   steps=(1, 2, 4, 8, 16, 30))
+                                   steps=tuple(s for s in (1, 2, 4, 8, 16) if s < args.horizon) + (args.horizon,))
     if args.warm_bracket is not None:
         settings = dataclasses.replace(settings, warm_bracket=args.warm_bracket)
     arrays = cache.arrays(args.sequence)
-    start = int(start_frames(len(arrays["poses"]), reads_before(config), settings.horizon, settings.every)[0])
+    starts = start_frames(len(arrays["poses"]), reads_before(config), settings.horizon, settings.every)
+    if len(starts) == 0:
+        sys.exit(f"error: {args.sequence} has {len(arrays['poses'])} frames, too few for a {settings.horizon}-step "
+                 f"rollout after the {reads_before(config)} it reads first; pass a smaller --horizon")
+    start = int(starts[0])
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), np.array([start]),
                             config, settings.horizon)
     result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs, settings.warm_bracket),
                                                     args.repeats)
     report = {"method": config.method, "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
               "warm_bracket": settings.warm_bracket,
-              "rollout_30_steps_s": rollout_seconds, "rollout_first_call_s": rollout_first}
+              "horizon": settings.horizon, "rollout_s": rollout_seconds, "rollout_first_call_s": rollout_first}
     if settings.warm_bracket > 0 and config.uses_heights:
         cold, _, cold_seconds = _timed(lambda: rollouts(avatar, inputs, 0.0), args.repeats)
         warm, full = np.asarray(result.heights), np.asarray(cold.heights)
@@ -94,21 +99,23 @@ def main():
         both = warm_crossed & full_crossed
         difference = np.where(both, np.abs(warm - full) * 1000, 0.0)
         over = (difference[0] > 0.1).sum(axis=-1)
-        report.update(rollout_30_steps_full_bracket_s=cold_seconds,
+        report.update(rollout_full_bracket_s=cold_seconds,
                       warm_minus_full_bracket_heights_mm={
                           "mean": round(float(difference[both].mean()), 5),
                           "max": round(float(difference.max()), 3),
-                          "mean_at_step_30": round(float(difference[0, -1][both[0, -1]].mean()), 5),
+                          "mean_at_horizon": round(float(difference[0, -1][both[0, -1]].mean()), 5),
                           "lines_crossed_in_both": round(float(both.mean()), 4),
                           "lines_over_0.1mm_per_step": [int(over.min()), int(over.max())],
                           "lines_crossed_in_one_only_per_step": int((warm_crossed != full_crossed)[0].sum(-1).max()),
                       })
 
-    frame = frame_at(result, 0, 8)
+    # The mesh, inside test and distance of one step in the rollout's middle, the 8th of 30.
+    step = min(8, settings.horizon)
+    frame = frame_at(result, 0, step)
     mesh, mesh_first, mesh_seconds = _timed(lambda: frame_mesh(avatar, frame, settings), args.repeats)
     report.update(mesh_s=mesh_seconds, mesh_first_call_s=mesh_first, mesh_faces=int(len(mesh.faces)),
                   mesh_query_ratio=round(mesh.queries / mesh.dense_queries, 4))
-    scan_vertices, _ = cache.scan(args.sequence, start + 7)
+    scan_vertices, _ = cache.scan(args.sequence, start + step - 1)
     _, _, distance_seconds = _timed(lambda: scan_to_prediction_mm(scan_vertices, mesh.vertices, mesh.faces),
                                     args.repeats)
     report.update(scan_to_prediction_s=distance_seconds, scan_vertices=int(len(scan_vertices)))
@@ -118,12 +125,12 @@ def main():
         report["volume_change"] = f"skipped: {skipped}"
     else:
         offsets = cube_offsets(settings.seed, settings.cube_points, settings.cube_size)
-        centers = jnp.asarray(registrations[args.sequence][start + 7], jnp.float32)
+        centers = jnp.asarray(registrations[args.sequence][start + step - 1], jnp.float32)
         points = (centers[:, None, :] + jnp.asarray(offsets, jnp.float32)[None]).reshape(-1, 3)
         _, inside_first, inside_seconds = _timed(lambda: inside_test(avatar, frame, points), args.repeats)
         scan = ScanFractions(cache, registrations, offsets)
         started = time.perf_counter()
-        scan(args.sequence, start + 7)
+        scan(args.sequence, start + step - 1)
         report.update(prediction_inside_test_s=inside_seconds, prediction_inside_first_call_s=inside_first,
                       inside_points=int(points.shape[0]),
                       scan_inside_fractions_s=round(time.perf_counter() - started, 3))
