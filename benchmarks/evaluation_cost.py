@@ -3,13 +3,14 @@
 python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_leg_jump]
     [--mesh-resolution 128] [--repeats 2] [--warm-bracket METRES] [--horizon 30]
 
-For the first start of an evaluation sequence: the rollout to the horizon (which keeps every step's
-Frame, so what follows decodes only; with a warm bracket also the same rollout re-encoded
-with the full bracket, and how far the two rollouts' heights differ on the lines crossed in
-both), one marching-cubes mesh (and its queries against the dense grid), one inside test of
-the prediction at the cube points around every registration vertex, the scan's inside
-fractions of one frame, and one scan-to-prediction distance. Each is timed after a warm-up
-call (compile excluded; the compile time of the first call is reported apart).
+For the first start of an evaluation sequence: the rollout to the horizon (which keeps every
+step's Frame, so what follows decodes only; with a warm bracket also the same rollout
+re-encoded with the full bracket, and how far the two rollouts' heights differ on the lines
+crossed in both), one marching-cubes mesh (and its queries against the dense grid), one
+inside test of the prediction at the cube points around every registration vertex, the
+scan's inside fractions of one frame, and one scan-to-prediction distance. Each is timed
+after a warm-up call (compile excluded; the compile time of the first call is reported
+apart).
 """
 
 from __future__ import annotations
