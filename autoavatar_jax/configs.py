@@ -274,12 +274,15 @@ def trained_part(record: dict) -> dict:
     return {section: fields for section, fields in record.items() if section != "evaluation"}
 
 
+def _changed_leaves(old: dict, new: dict, ignore: tuple) -> list[str]:
+    return [key for key in sorted(set(old) | set(new))
+            if old.get(key) != new.get(key) and key.rsplit(".", 1)[-1] not in ignore]
+
+
 def changed_fields(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
     """The dotted paths of the leaves in which two JSON records (nested dicts) differ, sorted;
     fields whose last name is in `ignore` may differ."""
-    old, new = _flat(old), _flat(new)
-    return [key for key in sorted(set(old) | set(new))
-            if old.get(key) != new.get(key) and key.rsplit(".", 1)[-1] not in ignore]
+    return _changed_leaves(_flat(old), _flat(new), ignore)
 
 
 def record_differences(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
@@ -287,4 +290,4 @@ def record_differences(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
     differ, named by their dotted path (`changed_fields`)."""
     old_leaves, new_leaves = _flat(old), _flat(new)
     return [f"{key}: {old_leaves.get(key)!r} there, {new_leaves.get(key)!r} now"
-            for key in changed_fields(old, new, ignore)]
+            for key in _changed_leaves(old_leaves, new_leaves, ignore)]

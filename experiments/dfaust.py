@@ -173,13 +173,15 @@ def _point_counts(text: str | None, flag: str) -> tuple[int, int, int] | None:
 DATA_FIELDS = ("subject", "data_root", "config.preset", "config.data.", "config.model.h_min", "config.model.h_max")
 
 
-def stale_outputs(changed) -> tuple[str, ...]:
-    """The entries of OUT (train, eval, renders) that a record differing in `changed` (dotted
-    paths, `configs.changed_fields`) makes stale: evaluation settings only the scores and
-    renders, anything else the trainings too."""
-    if not changed:
+def stale_outputs(old: dict, new: dict) -> tuple[str, ...]:
+    """The entries of OUT (train, eval, renders) that recording `new` over `old` (experiment.json
+    records) makes stale: the scores and renders when anything differs, the trainings too when
+    a part that training reads differs (`configs.trained_part`)."""
+    if not changed_fields(old, new):
         return ()
-    if all(key.startswith("config.evaluation.") for key in changed):
+    def trained(record):
+        return {**record, "config": trained_part(record.get("config", {}))}
+    if not changed_fields(trained(old), trained(new)):
         return ("eval", "renders")
     return ("train", "eval", "renders")
 
@@ -193,7 +195,7 @@ def _claim(out: Path, record: dict, force: bool) -> None:
     if path.exists():
         old = files.read_json(path)
         changed = changed_fields(old, record)
-        stale = stale_outputs(changed)
+        stale = stale_outputs(old, record)
         data_changed = any(key.startswith(DATA_FIELDS) for key in changed)
         if stale and not force:
             differences = record_differences(old, record)
