@@ -8,6 +8,8 @@ then compile it once, and nothing is left behind or read from an earlier run.
 
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 from autoavatar_jax.host import keep_freed_host_memory
@@ -24,6 +26,20 @@ keep_freed_host_memory()
 test_flags = ["--xla_backend_optimization_level=1"]
 if os.environ.get("PYTEST_XDIST_WORKER"):
     test_flags.append("--xla_cpu_multi_thread_eigen=false")
+# XLA:CPU's older loop emitters compile the tiny experiment's training updates 30-40 % faster
+# than its MLIR fusion emitters. A flag this XLA does not know aborts the process that reads
+# it, so the controller tries it in a child first (pytest-xdist's workers inherit the result).
+LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _xla_accepts(flag: str) -> bool:
+    env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True)
+    return probe.returncode == 0
+
+
+if not os.environ.get("PYTEST_XDIST_WORKER") and _xla_accepts(LEGACY_EMITTERS):
+    test_flags.append(LEGACY_EMITTERS)
 # Workers inherit the controller's flags: each is added once.
 xla_flags = os.environ.get("XLA_FLAGS", "").split()
 os.environ["XLA_FLAGS"] = " ".join(xla_flags + [flag for flag in test_flags if flag not in xla_flags])
