@@ -173,15 +173,17 @@ def _point_counts(text: str | None, flag: str) -> tuple[int, int, int] | None:
 DATA_FIELDS = ("subject", "data_root", "config.preset", "config.data.", "config.model.h_min", "config.model.h_max")
 
 
+def _trained_record(record: dict) -> dict:
+    return {**record, "config": trained_part(record.get("config", {}))}
+
+
 def stale_outputs(old: dict, new: dict) -> tuple[str, ...]:
     """The entries of OUT (train, eval, renders) that recording `new` over `old` (experiment.json
     records) makes stale: the scores and renders when anything differs, the trainings too when
     a part that training reads differs (`configs.trained_part`)."""
-    if not changed_fields(old, new):
+    if old == new:
         return ()
-    def trained(record):
-        return {**record, "config": trained_part(record.get("config", {}))}
-    if not changed_fields(trained(old), trained(new)):
+    if _trained_record(old) == _trained_record(new):
         return ("eval", "renders")
     return ("train", "eval", "renders")
 
