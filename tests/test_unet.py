@@ -4,6 +4,8 @@ Parameter counts at the paper configuration (256x256, 131 channels) are checked 
 ``jax.eval_shape`` only; forward passes run at 32x32 / 48x48 with few channels.
 """
 
+import functools
+
 import flax
 import jax
 import jax.numpy as jnp
@@ -16,14 +18,12 @@ from autoavatar_jax.model.unet import (
     PoseCompressor,
     UNet,
     UntiedConv,
-    add_untied_bias,
-    conv_nhwc,
     count_params,
     upsample2x,
 )
 
-# rbg keys: initialising through threefry costs ~8 s of XLA compile time on CPU for the
-# paper-width UNet; the rbg generator compiles in a fraction of that.
+# rbg keys: threefry's initialisation of the paper-width UNet compiles several times slower on
+# a CPU (docs/experiments.md).
 KEY = jax.random.key(0, impl="rbg")
 # A narrow UNet for forward / gradient tests: same topology, few channels.
 TINY = dict(down_features=(8, 16, 16, 16, 16), up_features=(16, 16, 16, 8))
@@ -360,33 +360,27 @@ def test_unet_values_match_an_independent_forward(tiny):
     np.testing.assert_allclose(y, expected, atol=1e-5)
 
 
-@pytest.mark.parametrize("kernel, stride, padding", [
-    (3, 1, ((1, 1), (1, 1))), (3, 2, ((1, 1), (1, 1))), (1, 2, "VALID"), (1, 1, ((0, 0), (0, 0))),
-])
-def test_conv_nhwc_matches_xla_convolution_and_its_gradients(kernel, stride, padding):
-    """The matrix-product convolution and its hand-written weight gradient equal XLA's
-    convolution differentiated by JAX, for a batch of 2 odd-sized maps."""
-    kx, kw, kg = jax.random.split(KEY, 3)
-    x = jax.random.normal(kx, (2, 9, 7, 5))
-    w = jax.random.normal(kw, (kernel, kernel, 5, 6))
-
-    def reference(x, w):
-        return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
-
-    ours = lambda x, w: conv_nhwc(x, w, (stride, stride), padding)  # noqa: E731
-    expected = reference(x, w)
-    np.testing.assert_allclose(ours(x, w), expected, rtol=1e-5, atol=1e-5)
-    cotangent = jax.random.normal(kg, expected.shape)
-    got = jax.vjp(ours, x, w)[1](cotangent)
-    want = jax.vjp(reference, x, w)[1](cotangent)
-    for a, b in zip(got, want):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-
-
-def test_untied_bias_gradient_sums_every_leading_axis():
-    y = jnp.zeros((3, 2, 4, 4, 5))
-    bias = jnp.zeros((4, 4, 5))
-    cotangent = jax.random.normal(KEY, y.shape)
-    dy, dbias = jax.vjp(add_untied_bias, y, bias)[1](cotangent)
-    np.testing.assert_array_equal(dy, cotangent)
-    np.testing.assert_allclose(dbias, cotangent.sum(axis=(0, 1)), rtol=1e-6, atol=1e-6)
+def test_cpu_workarounds_on_and_off_agree(tiny):
+    """The tiny UNet with `autoavatar_jax.cpu`'s gradients and with XLA's own: the same
+    parameter tree, forward outputs and parameter gradients to float32 rounding, every
+    parameter random so that each gradient is non-trivial; the two are different programs
+    (only the workarounds' trace holds custom-gradient calls)."""
+    _, params, x = tiny
+    rng = np.random.default_rng(3)
+    random = jax.tree_util.tree_map(
+        lambda leaf: jnp.asarray(rng.standard_normal(leaf.shape)
+                                 * (0.1 if leaf.ndim < 4 else 0.5 / np.sqrt(np.prod(leaf.shape[:-1]))), jnp.float32),
+        params,
+    )
+    target = jax.random.normal(jax.random.key(5, impl="rbg"), (1, 32, 32, 4))
+    models = {on: UNet(3, 4, **TINY, cpu_workarounds=on) for on in (True, False)}
+    assert jax.tree_util.tree_structure(models[False].init(KEY, x)) == jax.tree_util.tree_structure(params)
+    loss = lambda model, p: jnp.mean((model.apply(p, x) - target) ** 2)
+    outputs = {on: jax.jit(model.apply)(random, x) for on, model in models.items()}
+    gradients = {on: jax.jit(jax.grad(functools.partial(loss, model)))(random) for on, model in models.items()}
+    np.testing.assert_allclose(outputs[True], outputs[False], rtol=1e-5, atol=1e-6)
+    for on, off in zip(jax.tree_util.tree_leaves(gradients[True]), jax.tree_util.tree_leaves(gradients[False])):
+        assert np.abs(off).max() > 0
+        np.testing.assert_allclose(on, off, rtol=1e-4, atol=1e-5 * np.abs(off).max())
+    traced = {on: str(jax.make_jaxpr(model.apply)(random, x)) for on, model in models.items()}
+    assert "custom_vjp_call" in traced[True] and "custom_vjp_call" not in traced[False]

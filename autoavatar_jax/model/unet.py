@@ -25,6 +25,10 @@ Conventions chosen here
   ``F.interpolate(mode="bilinear", align_corners=False)`` (edge texels clamped), which is also
   what ``jax.image.resize(..., "bilinear")`` computes; :func:`upsample2x` uses the equivalent
   fixed 0.75 / 0.25 stencil because it is cheaper than ``jax.image.resize``'s dense matrices.
+* Gradients on a CPU: the convolutions' weight gradients and the untied biases' gradients are
+  `autoavatar_jax.cpu`'s when its switch is on (by default on the CPU backend), XLA's own
+  otherwise; each module's ``cpu_workarounds`` field overrides the default, with the same
+  parameters and the same results to float32 rounding.
 * The output layer is a 1x1 conv 64 -> out with an ordinary per-channel bias (not untied), weight
   and bias initialised to zero, followed by tanh: the UNet outputs exactly 0 at init. This is the
   reading that reproduces the pinned parameter count (see below).
@@ -58,7 +62,6 @@ again, so the output is ``(H, W, C_out)``).
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -66,6 +69,8 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from autoavatar_jax import cpu
 
 __all__ = [
     "UntiedConv",
@@ -111,86 +116,17 @@ def upsample2x(x: Array) -> Array:
     Equals PyTorch ``F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)``
     and ``jax.image.resize(x, (B, 2H, 2W, C), "bilinear")`` (tested), but is computed with the
     fixed 0.75 / 0.25 stencil of a x2 upsampling instead of ``jax.image.resize``'s dense
-    (2H x H) interpolation matrices: about 2x faster forward and backward on CPU (e.g. 128 ch,
-    128 -> 256: 7 vs 22 ms forward, 31 vs 53 ms gradient), a small share of a UNet pass either way.
+    (2H x H) interpolation matrices, which cost more forward and backward for the same result
+    (docs/experiments.md).
     """
     if x.ndim != 4:
         raise ValueError(f"upsample2x expects (B, H, W, C), got shape {x.shape}")
     return _up2_axis(_up2_axis(x, 1), 2)
 
 
-_NHWC = ("NHWC", "HWIO", "NHWC")
-
-
-def _sum_leading(x: Array, ndim: int) -> Array:
-    """x summed over all but its last ndim axes, as a chain of additions: XLA:CPU's library
-    reduction over a short leading axis runs at a twentieth of this loop's speed (3 maps of
-    128x128x98: 114 ms)."""
-    rows = x.reshape((-1,) + x.shape[x.ndim - ndim :])
-    return functools.reduce(jnp.add, list(rows)) if rows.shape[0] <= 16 else rows.sum(axis=0)
-
-
-@jax.custom_vjp
-def add_untied_bias(y: Array, bias: Array) -> Array:
-    """y (...,H,W,C) + bias (H,W,C), the bias's gradient summed by `_sum_leading`."""
-    return y + bias
-
-
-add_untied_bias.defvjp(lambda y, bias: (y + bias, None), lambda _, g: (g, _sum_leading(g, 3)))
-
-
-def _xla_conv(x: Array, kernel: Array, strides: tuple, padding: tuple) -> Array:
-    return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_NHWC)
-
-
-_conv = functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))(_xla_conv)
-
-
-def _conv_fwd(x, kernel, strides, padding):
-    return _conv(x, kernel, strides, padding), (x, kernel)
-
-
-def _conv_bwd(strides, padding, residuals, cotangent):
-    x, kernel = residuals
-    _, input_pullback = jax.vjp(lambda x: _xla_conv(x, kernel, strides, padding), x)
-    (input_gradient,) = input_pullback(cotangent)
-    padded = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
-    (sh, sw), (ho, wo) = strides, cotangent.shape[1:3]
-    kh, kw = kernel.shape[:2]
-    rows = cotangent.reshape(-1, cotangent.shape[-1])
-    window = (x.shape[0], sh * (ho - 1) + 1, sw * (wo - 1) + 1, x.shape[-1])
-
-    def tap(index):
-        # One traced body for every tap: unrolled, the 9 products of each 3x3 convolution
-        # doubled the UNet's compile time.
-        start = (0, index // kw, index % kw, 0)
-        shifted = jax.lax.dynamic_slice(padded, start, window)[:, ::sh, ::sw]
-        return shifted.reshape(-1, x.shape[-1]).T @ rows
-
-    taps = jax.lax.map(tap, jnp.arange(kh * kw))
-    return input_gradient, taps.reshape(kernel.shape).astype(kernel.dtype)
-
-
-_conv.defvjp(_conv_fwd, _conv_bwd)
-
-
-def conv_nhwc(x: Array, kernel: Array, strides, padding, *, lhs_dilation=None, rhs_dilation=None,
-              dimension_numbers=None, feature_group_count=1, precision=None) -> Array:
-    """A dense NHWC / HWIO convolution, x (B,H,W,I) * kernel (kh,kw,I,O) -> (B,H',W',O): XLA's
-    convolution and input gradient, with the weight gradient as one (I x O) matrix product per
-    kernel tap over the shifted input. XLA:CPU's own weight-gradient convolution runs at a
-    third of its forward convolution's rate (3x3, 131 -> 131 channels at 128x128: 0.33 s
-    against 0.09 s forward); the products take 0.15 s. (A 1x1 forward written as a matrix
-    product was faster still, but its gradient came out wrong under a batch sharded over two
-    devices, tests/test_sharding.py.) Called by `nn.Conv` (its `conv_general_dilated` hook), so
-    the parameters are those of an ordinary flax convolution; reverse-mode differentiable."""
-    if (lhs_dilation not in (None, (1, 1)) or rhs_dilation not in (None, (1, 1)) or feature_group_count != 1
-            or precision is not None):
-        raise ValueError("conv_nhwc supports only undilated, ungrouped convolutions at default precision")
-    del dimension_numbers  # flax's NHWC / HWIO numbering, the only one nn.Conv builds for 2-D inputs
-    if isinstance(padding, str):
-        padding = jax.lax.padtype_to_pads(x.shape[1:3], kernel.shape[:2], strides, padding)
-    return _conv(x, kernel, tuple(strides), tuple(tuple(p) for p in padding))
+def _convolution(workarounds: bool) -> Callable:
+    """nn.Conv's ``conv_general_dilated``: XLA's own, or `cpu.conv_nhwc` with the workarounds."""
+    return cpu.conv_nhwc if workarounds else jax.lax.conv_general_dilated
 
 
 def _leaky(x: Array) -> Array:
@@ -215,6 +151,8 @@ class UntiedConv(nn.Module):
     Kernel init: PyTorch's default (:data:`torch_conv_kernel_init`); bias init: zeros.
 
     Input ``(B, H, W, C_in)`` -> ``(B, H_out, W_out, features)``.
+    ``cpu_workarounds``: whether to use `autoavatar_jax.cpu`'s gradients (None: that module's
+    process default, read when the module is traced); the results agree either way.
     """
 
     features: int
@@ -222,9 +160,11 @@ class UntiedConv(nn.Module):
     stride: int = 1
     kernel_init: Callable = torch_conv_kernel_init
     bias_init: Callable = nn.initializers.zeros_init()
+    cpu_workarounds: bool | None = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
+        workarounds = cpu.workarounds_enabled(self.cpu_workarounds)
         k, s = self.kernel_size, self.stride
         pad = k // 2
         y = nn.Conv(
@@ -234,13 +174,13 @@ class UntiedConv(nn.Module):
             padding=((pad, pad), (pad, pad)),
             use_bias=False,
             kernel_init=self.kernel_init,
-            conv_general_dilated=conv_nhwc,
+            conv_general_dilated=_convolution(workarounds),
             name="conv",
         )(x)
         h_out, w_out = -(-x.shape[-3] // s), -(-x.shape[-2] // s)
         assert y.shape[-3:-1] == (h_out, w_out), (y.shape, h_out, w_out)
         bias = self.param("bias", self.bias_init, (h_out, w_out, self.features), y.dtype)
-        return add_untied_bias(y, bias)
+        return cpu.add_untied_bias(y, bias) if workarounds else y + bias
 
 
 class Block(nn.Module):
@@ -252,6 +192,8 @@ class Block(nn.Module):
       skip 1x1 in->out is applied to the upsampled input.
 
     Both convs are :class:`UntiedConv` s with ``kernel x kernel`` kernels.
+    ``cpu_workarounds``: whether to use `autoavatar_jax.cpu`'s gradients (None: that module's
+    process default, read when the module is traced); the results agree either way.
     """
 
     features_in: int
@@ -259,6 +201,7 @@ class Block(nn.Module):
     kernel: int = 3
     down: bool = False
     up: bool = False
+    cpu_workarounds: bool | None = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -277,8 +220,10 @@ class Block(nn.Module):
         else:
             mid = self.features_in
         stride = 2 if self.down else 1
-        h = _leaky(UntiedConv(mid, self.kernel, name="conv1")(x))
-        h = _leaky(UntiedConv(self.features_out, self.kernel, stride=stride, name="conv2")(h))
+        workarounds = cpu.workarounds_enabled(self.cpu_workarounds)
+        h = _leaky(UntiedConv(mid, self.kernel, cpu_workarounds=workarounds, name="conv1")(x))
+        h = _leaky(UntiedConv(self.features_out, self.kernel, stride=stride, cpu_workarounds=workarounds,
+                              name="conv2")(h))
         skip = nn.Conv(
             self.features_out,
             (1, 1),
@@ -286,7 +231,7 @@ class Block(nn.Module):
             padding="VALID",
             use_bias=False,
             kernel_init=torch_conv_kernel_init,
-            conv_general_dilated=conv_nhwc,
+            conv_general_dilated=_convolution(workarounds),
             name="skip",
         )(x)
         return h + skip
@@ -296,14 +241,18 @@ class PoseCompressor(nn.Module):
     """1x1 :class:`Block` (in -> in -> ``features_out``) compressing a pose(-derivative) map.
 
     ``(B, H, W, in_channels)`` -> ``(B, H, W, features_out)``; any resolution.
+    ``cpu_workarounds``: whether to use `autoavatar_jax.cpu`'s gradients (None: that module's
+    process default, read when the module is traced); the results agree either way.
     """
 
     in_channels: int
     features_out: int = 32
+    cpu_workarounds: bool | None = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        return Block(self.in_channels, self.features_out, kernel=1, name="block")(x)
+        return Block(self.in_channels, self.features_out, kernel=1, cpu_workarounds=self.cpu_workarounds,
+                     name="block")(x)
 
 
 class UNet(nn.Module):
@@ -312,12 +261,15 @@ class UNet(nn.Module):
     ``(B, S, S', in_channels)`` -> ``(B, S, S', out_channels)`` in (-1, 1); also accepts a single
     ``(S, S', in_channels)`` map. ``S`` and ``S'`` must be divisible by 16 (four stride-2 levels);
     the untied biases take the resolution seen at init.
+    ``cpu_workarounds``: whether to use `autoavatar_jax.cpu`'s gradients (None: that module's
+    process default, read when the module is traced); the results agree either way.
     """
 
     in_channels: int
     out_channels: int = 64
     down_features: tuple[int, ...] = (64, 128, 256, 256, 256)
     up_features: tuple[int, ...] = (256, 256, 128, 64)
+    cpu_workarounds: bool | None = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -337,15 +289,16 @@ class UNet(nn.Module):
             raise ValueError("need one up block per down block")
 
         feats = self.down_features
-        y = Block(self.in_channels, feats[0], name="in_block")(x)
+        workarounds = cpu.workarounds_enabled(self.cpu_workarounds)
+        y = Block(self.in_channels, feats[0], cpu_workarounds=workarounds, name="in_block")(x)
         skips = [y]  # resolutions S, S/2, S/4, S/8 (the S/16 output is not a skip)
         for i in range(1, len(feats)):
-            y = Block(feats[i - 1], feats[i], down=True, name=f"down{i}")(y)
+            y = Block(feats[i - 1], feats[i], down=True, cpu_workarounds=workarounds, name=f"down{i}")(y)
             skips.append(y)
         skips.pop()
         f_in = feats[-1]
         for i, f_out in enumerate(self.up_features, start=1):
-            y = Block(f_in, f_out, up=True, name=f"up{i}")(y)
+            y = Block(f_in, f_out, up=True, cpu_workarounds=workarounds, name=f"up{i}")(y)
             y = y + skips.pop()
             f_in = f_out
         y = nn.Conv(
@@ -354,7 +307,7 @@ class UNet(nn.Module):
             use_bias=True,
             kernel_init=nn.initializers.zeros_init(),
             bias_init=nn.initializers.zeros_init(),
-            conv_general_dilated=conv_nhwc,
+            conv_general_dilated=_convolution(workarounds),
             name="out_conv",
         )(y)
         return jnp.tanh(y)
