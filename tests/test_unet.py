@@ -360,27 +360,36 @@ def test_unet_values_match_an_independent_forward(tiny):
     np.testing.assert_allclose(y, expected, atol=1e-5)
 
 
-def test_cpu_workarounds_on_and_off_agree(tiny):
-    """The tiny UNet with `autoavatar_jax.cpu`'s gradients and with XLA's own: the same
+def test_cpu_workarounds_on_and_off_agree():
+    """A one-level UNet with `autoavatar_jax.cpu`'s gradients and with XLA's own: the same
     parameter tree, forward outputs and parameter gradients to float32 rounding, every
     parameter random so that each gradient is non-trivial; the two are different programs
     (only the workarounds' trace holds custom-gradient calls)."""
-    _, params, x = tiny
+    widths = dict(down_features=(4, 8), up_features=(4,))
+    models = {on: UNet(3, 4, **widths, cpu_workarounds=on) for on in (True, False)}
+    x = jax.random.normal(KEY, (2, 8, 8, 3))
+    target = jax.random.normal(jax.random.key(5, impl="rbg"), (2, 8, 8, 4))
+    shapes = {on: _shapes(model, x.shape) for on, model in models.items()}
+    assert jax.tree_util.tree_structure(shapes[True]) == jax.tree_util.tree_structure(shapes[False])
     rng = np.random.default_rng(3)
-    random = jax.tree_util.tree_map(
+    params = jax.tree_util.tree_map(
         lambda leaf: jnp.asarray(rng.standard_normal(leaf.shape)
-                                 * (0.1 if leaf.ndim < 4 else 0.5 / np.sqrt(np.prod(leaf.shape[:-1]))), jnp.float32),
-        params,
+                                 * (0.1 if len(leaf.shape) < 4 else 0.5 / np.sqrt(np.prod(leaf.shape[:-1]))),
+                                 jnp.float32),
+        shapes[True],
     )
-    target = jax.random.normal(jax.random.key(5, impl="rbg"), (1, 32, 32, 4))
-    models = {on: UNet(3, 4, **TINY, cpu_workarounds=on) for on in (True, False)}
-    assert jax.tree_util.tree_structure(models[False].init(KEY, x)) == jax.tree_util.tree_structure(params)
-    loss = lambda model, p: jnp.mean((model.apply(p, x) - target) ** 2)
-    outputs = {on: jax.jit(model.apply)(random, x) for on, model in models.items()}
-    gradients = {on: jax.jit(jax.grad(functools.partial(loss, model)))(random) for on, model in models.items()}
-    np.testing.assert_allclose(outputs[True], outputs[False], rtol=1e-5, atol=1e-6)
-    for on, off in zip(jax.tree_util.tree_leaves(gradients[True]), jax.tree_util.tree_leaves(gradients[False])):
+
+    def loss(model, p):
+        output = model.apply(p, x)
+        return jnp.mean((output - target) ** 2), output
+
+    results = {on: jax.jit(jax.grad(functools.partial(loss, model), has_aux=True))(params)
+               for on, model in models.items()}
+    (gradient_on, output_on), (gradient_off, output_off) = results[True], results[False]
+    assert np.std(output_off) > 0.05
+    np.testing.assert_allclose(output_on, output_off, rtol=1e-5, atol=1e-6)
+    for on, off in zip(jax.tree_util.tree_leaves(gradient_on), jax.tree_util.tree_leaves(gradient_off)):
         assert np.abs(off).max() > 0
         np.testing.assert_allclose(on, off, rtol=1e-4, atol=1e-5 * np.abs(off).max())
-    traced = {on: str(jax.make_jaxpr(model.apply)(random, x)) for on, model in models.items()}
+    traced = {on: str(jax.make_jaxpr(model.apply)(params, x)) for on, model in models.items()}
     assert "custom_vjp_call" in traced[True] and "custom_vjp_call" not in traced[False]
