@@ -1,14 +1,14 @@
-"""Process-wide settings of the host's memory allocator, applied by the command-line entry
-points (the `experiments` package as it loads, `autoavatar_jax.train`'s main, the benchmarks
-and the tests) before numpy and XLA start their threads.
+"""Process-wide settings of the host's memory allocator. Nothing applies them on import: each
+command calls `keep_freed_host_memory` at the start of its `main()` (`experiments.dfaust`,
+`experiments.animate`, `autoavatar_jax.train`, `autoavatar_jax.data.prepare`), the benchmarks
+before their imports (`allocator_choice`) and the tests in their conftest.
 
 XLA:CPU allocates every program's temporaries afresh on each call, from the threads that run
 it. glibc serves such large blocks from `mmap` or from per-thread arenas and hands them back to
 the kernel when they are freed, so every step touches its hundreds of megabytes of
-temporaries as new pages; where a page fault is expensive (5.2 us a page in the virtual
-machines this project is tested on, which return freed pages to their host), that was a third
-of a CPU training step. One arena grown by `sbrk` and never trimmed keeps those pages mapped
-from one step to the next.
+temporaries as new pages; where a page fault is expensive (virtual machines that return freed
+pages to their host), that is a large share of a CPU training step (docs/experiments.md). One
+arena grown by `sbrk` and never trimmed keeps those pages mapped from one step to the next.
 """
 
 from __future__ import annotations
@@ -26,10 +26,10 @@ _SETTINGS = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, -1), (_M_T
 def keep_freed_host_memory() -> bool:
     """Tells glibc's allocator to keep freed memory mapped for reuse (one arena, no `mmap`
     blocks, no trimming). Returns whether it applied: False off Linux or without glibc. The
-    process's resident memory then stays at its peak. Call it before numpy or jax is
-    imported: threads that have already allocated keep their arenas (after those imports a
-    UV-64 step still faulted 38,000 to 78,000 pages instead of 900, and after jax's backend
-    had started, as many as unset)."""
+    process's resident memory then stays at its peak. Call it before jax's backend starts
+    (its first computation or `jax.devices()`), whose threads would keep the arenas they had
+    already allocated from; importing the commands' modules does not start it
+    (tests/test_host.py), so the start of a command's `main()` is early enough."""
     if not sys.platform.startswith("linux"):
         return False
     name = ctypes.util.find_library("c")

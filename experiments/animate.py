@@ -54,6 +54,7 @@ from autoavatar_jax.body.model import SMPL_NUM_JOINTS, SMPL_POSE_DIM, BodyModel,
 from autoavatar_jax.configs import EvaluationConfig
 from autoavatar_jax.data import formats, motions
 from autoavatar_jax.evaluate import RolloutInputs, frame_at, frame_mesh, rollouts
+from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.meshing import MeshResult
 from autoavatar_jax.metrics import closest_distances
 from autoavatar_jax.model.autoavatar import PAPER_NAMES, Frame, ModelConfig
@@ -437,6 +438,7 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> int:
+    keep_freed_host_memory()  # before jax's backend starts its threads (autoavatar_jax.host)
     args = parse_args(argv)
     try:
         settings = mesh_settings(args.run, args.mesh_resolution)

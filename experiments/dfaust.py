@@ -46,6 +46,7 @@ from autoavatar_jax.evaluate import (
     summarise,
     untrained_config,
 )
+from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.autoavatar import METHODS
 from autoavatar_jax.runs import RunDir, load_run, untrained_avatar
@@ -96,6 +97,7 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> int:
+    keep_freed_host_memory()  # before jax's backend starts its threads (autoavatar_jax.host)
     args = parse_args(argv)
     try:
         return run(args)

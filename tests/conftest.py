@@ -14,7 +14,7 @@ import tempfile
 
 from autoavatar_jax.host import keep_freed_host_memory
 
-# Before numpy and jax start their threads (autoavatar_jax.host).
+# This process, like a command at its start, sets the allocator before jax's backend starts (autoavatar_jax.host).
 keep_freed_host_memory()
 
 # The tests' models are tiny and run a few steps, so compiling is most of their time: LLVM at

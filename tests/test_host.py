@@ -1,9 +1,13 @@
 """The host allocator setting: on glibc, memory freed by one large allocation is reused by the
-next without faulting its pages in again."""
+next without faulting its pages in again; the commands set it when they start, not when they
+are imported."""
 
 import ctypes
+import os
 import resource
+import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -37,3 +41,24 @@ def test_a_freed_block_is_reused_without_faulting_its_pages_again():
 
 def test_the_default_allocator_can_be_asked_for():
     assert allocator_choice(["benchmarks/train_step.py", "--default-allocator"]) == "default"
+
+
+COMMANDS = ("experiments.dfaust", "experiments.animate", "autoavatar_jax.train", "autoavatar_jax.data.prepare")
+
+
+def test_importing_the_commands_neither_sets_the_allocator_nor_starts_jax():
+    """Each command sets the allocator at the start of its main(), which is early enough only
+    while importing its module leaves XLA's backend (and its threads) unstarted."""
+    script = "\n".join([
+        "import autoavatar_jax.host as host",
+        "calls = []",
+        "host.keep_freed_host_memory = lambda: calls.append(1)",
+        *(f"import {module}" for module in COMMANDS),
+        "from jax._src import xla_bridge",
+        "print(len(calls), xla_bridge.backends_are_initialized())",
+    ])
+    root = Path(__file__).resolve().parents[1]
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=root,
+                            env={**os.environ, "PYTHONPATH": str(root)}, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["0", "False"]

@@ -59,6 +59,7 @@ from autoavatar_jax.data.cache import (
     body_digest,
     expected_shapes,
 )
+from autoavatar_jax.host import keep_freed_host_memory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -615,6 +616,7 @@ def _prepare_owned(data_root, subject, out, sequences, split, split_like, body, 
 
 
 def main(argv=None) -> int:
+    keep_freed_host_memory()  # before jax's backend starts its threads (autoavatar_jax.host)
     parser = argparse.ArgumentParser(
         prog="python -m autoavatar_jax.data.prepare",
         description=__doc__,
