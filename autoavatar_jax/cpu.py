@@ -19,7 +19,8 @@ modules take a field ``cpu_workarounds: bool | None`` (None: this process's defa
 default is on when JAX's default backend is the CPU and off otherwise; the environment
 variable ``AUTOAVATAR_CPU_WORKAROUNDS`` (``1`` on, ``0`` off) overrides it for a process, and
 is read at each trace, so set it before the first one: a compiled program keeps the choice it
-was traced with. The benchmarks' ``--no-cpu-workarounds`` flag sets it to ``0``.
+was traced with. The benchmarks' ``--cpu-workarounds on|off`` flag sets it, so that a GPU run
+can be timed with and without the workarounds.
 
 The host allocator setting (`autoavatar_jax.host`) is a process setting, not part of any
 traced program; each command applies it at its start.
@@ -63,21 +64,25 @@ def workarounds_enabled(override: bool | None = None) -> bool:
     return jax.default_backend() == "cpu"
 
 
-WORKAROUNDS_FLAG = "--no-cpu-workarounds"
+WORKAROUNDS_FLAG = "--cpu-workarounds"
+_FLAG_SETTINGS = {"on": "1", "off": "0"}
 
 
 def add_workarounds_flag(parser) -> None:
-    """Declares WORKAROUNDS_FLAG on a benchmark's argparse parser."""
-    parser.add_argument(WORKAROUNDS_FLAG, action="store_true",
-                        help=f"trace without autoavatar_jax.cpu's workarounds (sets {ENVIRONMENT_VARIABLE}=0)")
+    """Declares WORKAROUNDS_FLAG (``on`` / ``off``) on a benchmark's argparse parser."""
+    parser.add_argument(WORKAROUNDS_FLAG, choices=tuple(_FLAG_SETTINGS), default=None,
+                        help=f"trace with or without autoavatar_jax.cpu's workarounds (sets {ENVIRONMENT_VARIABLE}; "
+                             "default: on for the CPU backend, off otherwise)")
 
 
-def workarounds_choice(turned_off: bool) -> bool:
-    """The benchmarks' WORKAROUNDS_FLAG, applied before anything is traced: when `turned_off`,
-    sets ``AUTOAVATAR_CPU_WORKAROUNDS=0`` for this process. Returns whether the workarounds
-    are on, recorded beside the timings."""
-    if turned_off:
-        os.environ[ENVIRONMENT_VARIABLE] = "0"
+def workarounds_choice(choice: str | None) -> bool:
+    """The benchmarks' WORKAROUNDS_FLAG, applied before anything is traced: ``"on"`` or
+    ``"off"`` sets ``AUTOAVATAR_CPU_WORKAROUNDS`` to 1 or 0 for this process, None leaves the
+    default. Returns whether the workarounds are on, recorded beside the timings."""
+    if choice is not None:
+        if choice not in _FLAG_SETTINGS:
+            raise ValueError(f"{WORKAROUNDS_FLAG} must be one of {', '.join(_FLAG_SETTINGS)}, got {choice!r}")
+        os.environ[ENVIRONMENT_VARIABLE] = _FLAG_SETTINGS[choice]
     return workarounds_enabled()
 
 

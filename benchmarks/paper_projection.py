@@ -3,6 +3,7 @@ evaluation start, and the projected wall time of the paper's 90000 + 7500 steps,
 
 python benchmarks/paper_projection.py --cache CACHE [--run RUN] [--method ours] [--steps 5]
     [--mesh-resolution 256] [--uv 64 --points 2000,2000,500 --rollout-points 500,500,250]
+    [--default-allocator] [--cpu-workarounds on|off]
 
 Meant for a GPU (the paper trains on one), and runs anywhere. The steps are timed as
 `benchmarks/train_step.py` times them. The evaluation start is the paper's protocol for one
@@ -10,7 +11,8 @@ start: the 30-step rollout, one mesh at --mesh-resolution and the inside test at
 points around every vertex of the posed body. With --run the start uses that trained avatar;
 without it, a freshly initialised one of the preset, whose re-encoding may find no crossing
 and so stop its root finds early (the time is then a lower bound; the JSON says which).
-The size flags exist to try the script on a small machine first.
+The size flags exist to try the script on a small machine first; --cpu-workarounds on times a
+GPU with `autoavatar_jax.cpu`'s gradients (off there by default).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from train_step import stand_in_caches, time_stage
 
 from autoavatar_jax import evaluate
 from autoavatar_jax.configs import get_config
+from autoavatar_jax.cpu import add_workarounds_flag, workarounds_choice
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.avatar import Avatar
@@ -55,7 +58,9 @@ def main():
     parser.add_argument("--points", default=None)
     parser.add_argument("--rollout-points", default=None)
     add_allocator_flag(parser)
+    add_workarounds_flag(parser)
     args = parser.parse_args()
+    cpu_workarounds = workarounds_choice(args.cpu_workarounds)
     counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
     config = get_config("paper", method=args.method, uv_resolution=args.uv,
                         train=dict(stage1_points=counts(args.points), stage2_points=counts(args.rollout_points)),
@@ -91,7 +96,8 @@ def main():
 
     print(json.dumps({
         "device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
-        "cpu": platform.processor() or platform.machine(), "host_allocator": HOST_ALLOCATOR, "method": args.method,
+        "cpu": platform.processor() or platform.machine(), "host_allocator": HOST_ALLOCATOR,
+        "cpu_workarounds": cpu_workarounds, "method": args.method,
         "config": {"uv_resolution": config.model.uv_resolution, "stage1_points": list(train.stage1_points),
                    "stage2_points": list(train.stage2_points), "mesh_resolution": settings.mesh_resolution},
         "stage1": stages[1], "stage2": stages[2],

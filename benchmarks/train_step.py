@@ -3,6 +3,7 @@
 python benchmarks/train_step.py --cache CACHE [--presets quick,paper] [--methods ours,pose,...]
     [--stages 1,2] [--steps 3] [--sequences 2] [--uv 64] [--points 2000,2000,500]
     [--rollout-points 500,500,250] [--neighbours 20] [--decoder-hidden 128] [--no-body-prior]
+    [--default-allocator] [--cpu-workarounds on|off]
 
 The size flags override every preset's values, e.g. the paper's network at UV 64:
 `--presets paper --uv 64 --points 2000,2000,500 --neighbours 20 --decoder-hidden 128
@@ -33,6 +34,7 @@ import jax
 import numpy as np
 
 from autoavatar_jax.configs import get_config
+from autoavatar_jax.cpu import add_workarounds_flag, workarounds_choice
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import device_cache_from_arrays, with_rollout
 from autoavatar_jax.model.autoavatar import METHODS
@@ -92,7 +94,9 @@ def main():
     parser.add_argument("--decoder-hidden", type=int, default=None)
     parser.add_argument("--no-body-prior", action="store_true")
     add_allocator_flag(parser)
+    add_workarounds_flag(parser)
     args = parser.parse_args()
+    cpu_workarounds = workarounds_choice(args.cpu_workarounds)
     counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
     overrides = dict(model=dict(uv_resolution=args.uv, neighbours=args.neighbours,
                                 decoder_hidden=args.decoder_hidden, body_prior=False if args.no_body_prior else None),
@@ -115,6 +119,7 @@ def main():
                 results.append(entry)
     print(json.dumps({"device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
                       "cpu": platform.processor() or platform.machine(), "host_allocator": HOST_ALLOCATOR,
+                      "cpu_workarounds": cpu_workarounds,
                       "results": results}, indent=1))
 
 

@@ -65,10 +65,15 @@ def test_the_switch_reads_its_override_then_the_environment_then_the_backend(mon
         cpu.workarounds_enabled()
 
 
-def test_the_benchmarks_flag_turns_the_workarounds_off_for_the_process(monkeypatch):
-    monkeypatch.setenv(cpu.ENVIRONMENT_VARIABLE, "1")
+def test_the_benchmarks_flag_sets_the_switch_for_the_process(monkeypatch):
+    monkeypatch.delenv(cpu.ENVIRONMENT_VARIABLE, raising=False)
     parser = argparse.ArgumentParser()
     cpu.add_workarounds_flag(parser)
-    assert cpu.workarounds_choice(parser.parse_args([]).no_cpu_workarounds)
-    assert not cpu.workarounds_choice(parser.parse_args([cpu.WORKAROUNDS_FLAG]).no_cpu_workarounds)
+    flag = lambda *argv: parser.parse_args(list(argv)).cpu_workarounds
+    assert cpu.workarounds_choice(flag()) == (jax.default_backend() == "cpu")
+    assert not cpu.workarounds_choice(flag(cpu.WORKAROUNDS_FLAG, "off"))
     assert not cpu.workarounds_enabled()
+    assert cpu.workarounds_choice(flag(cpu.WORKAROUNDS_FLAG, "on"))
+    assert cpu.workarounds_enabled()
+    with pytest.raises(ValueError, match="--cpu-workarounds must be one of on, off"):
+        cpu.workarounds_choice("auto")
