@@ -19,6 +19,7 @@ import dataclasses
 import json
 from typing import Any
 
+from autoavatar_jax.model.additions import from_flat_fields
 from autoavatar_jax.model.autoavatar import METHODS, ModelConfig
 from autoavatar_jax.model.losses import LossWeights
 
@@ -109,7 +110,8 @@ class EvaluationConfig:
     each registration vertex. Each rollout step re-encodes its prediction bracketing within
     +- warm_bracket metres of the step before's heights first, on every line where that
     brackets a crossing (`heights.bracket_near_guess`); 0 brackets every line over the
-    whole height range, as training does."""
+    whole height range, as training and the original implementation do (the default is a
+    departure from the original for speed: `DEPARTURES_FROM_ORIGINAL`)."""
 
     mesh_resolution: int = 256
     start_resolution: int = 16
@@ -152,6 +154,18 @@ class EvaluationConfig:
         """The steps whose inside fractions the volume changes need."""
         return tuple(sorted({t for s in self.volume_steps for t in (s - 1, s)}))
 
+
+# The settings of the `paper` preset that differ from the original implementation's, each with
+# why; everything else in `paper` is the original's (docs/architecture.md, "What the paper leaves
+# out"). Speed approximations, measured in docs/experiments.md.
+DEPARTURES_FROM_ORIGINAL = {
+    "evaluation.warm_bracket": "each rollout step re-encodes within 5 mm of the step before's heights first, "
+                               "where the original samples every line over the whole height range; the "
+                               "roots agree to the solver's tolerance where the bracket holds one",
+    "model.height_atol": "the height root find is an Illinois regula falsi (the paper's secant method) "
+                         "stopped at 10 um, where the original bisects twice and interpolates once",
+    "model.height_max_steps": "the same root find capped at 4 passes, which reach 10 um on almost every line",
+}
 
 SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "evaluation": EvaluationConfig}
 
@@ -198,8 +212,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # split), where 8-step rollouts instead cost 12 % at step 1 for 1 % at step 30.
     "quick": {
         "data": dict(points=4096, frames=180),
-        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True, derivative_scale=60.0,
-                      learned_retention=True, prior_extremities=True),
+        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64,
+                      additions=dict(body_prior=True, derivative_scale=60.0, learned_retention=True,
+                                     prior_extremities=True)),
         "train": dict(stage1_steps=750, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
                       loss_weights=dict(surface=50.0, normal=1.0), perturbation_sigma=0.01,
                       stage1_points=(1024, 1024, 256),
@@ -220,7 +235,8 @@ def _field_sections() -> dict[str, list[str]]:
 def get_config(preset: str = "quick", **overrides) -> ExperimentConfig:
     """The named preset with overrides, given per section (model=dict(method="pose")) or by a
     field name that only one section has (method="pose", stage1_steps=20); None values are
-    ignored. Raises a ValueError naming an unknown preset, section or field."""
+    ignored, except model=dict(additions=None), the paper's model. Raises a ValueError naming
+    an unknown preset, section or field."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
     values = {section: dict(PRESETS[preset].get(section, {})) for section in SECTIONS}
@@ -232,7 +248,8 @@ def get_config(preset: str = "quick", **overrides) -> ExperimentConfig:
             unknown = set(value) - {f.name for f in dataclasses.fields(SECTIONS[name])}
             if unknown:
                 raise ValueError(f"{name} has no field {', '.join(sorted(unknown))}")
-            values[name].update({k: v for k, v in value.items() if v is not None})
+            # model.additions=None means the paper's model, not "not given".
+            values[name].update({k: v for k, v in value.items() if v is not None or k == "additions"})
         elif len(owners.get(name, [])) == 1:
             values[owners[name][0]][name] = value
         elif name in owners:
@@ -247,9 +264,13 @@ def get_config(preset: str = "quick", **overrides) -> ExperimentConfig:
 
 
 def config_from_json(record: dict) -> ExperimentConfig:
-    """The ExperimentConfig that `to_json` wrote (lists back to tuples); a ValueError names a
-    section or field this version does not know."""
+    """The ExperimentConfig that `to_json` wrote (lists back to tuples); a record written before
+    the model's additions nested has them moved into `model.additions`
+    (`additions.from_flat_fields`). A ValueError names a section or field this version does not
+    know."""
     sections = {}
+    if isinstance(record.get("model"), dict):
+        record = {**record, "model": from_flat_fields(record["model"])}
     for section, cls in SECTIONS.items():
         if section not in record:
             raise ValueError(f"the configuration record has no section {section!r}")

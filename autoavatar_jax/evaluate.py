@@ -29,6 +29,7 @@ from autoavatar_jax.configs import EvaluationConfig, ExperimentConfig
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.meshing import MeshResult, grid_for_box, mesh_sdf
 from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_prediction_mm, volume_change_mse
+from autoavatar_jax.model.additions import with_body_prior
 from autoavatar_jax.model.autoavatar import Frame, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, Rollout, rollout
 from autoavatar_jax.model.heights import crossed
@@ -218,20 +219,20 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
                                    scan_fractions(name, start + step - 1))
         extra = [t for t in extra_steps if t not in settings.steps and keep_mesh(s, t)]
         for step in sorted((*settings.steps, *extra)):
-            frame = start + step - 1
-            mesh = frame_mesh(avatar, frame_at(result, s, step), settings)
+            target = start + step - 1
+            surface = frame_mesh(avatar, frame_at(result, s, step), settings)
             distance = volume = None
             if step in settings.steps:
                 distance = np.nan
-                if len(mesh.faces):
-                    distance = scan_to_prediction_mm(cache.scan(name, frame)[0], mesh.vertices, mesh.faces)
+                if len(surface.faces):
+                    distance = scan_to_prediction_mm(cache.scan(name, target)[0], surface.vertices, surface.faces)
                 if fractions and step in settings.volume_steps:
                     (pred_a, scan_a), (pred_b, scan_b) = fractions[step - 1], fractions[step]
                     volume = volume_change_mse(np.stack([scan_a, scan_b]), np.stack([pred_a, pred_b]), keep)
             if progress is not None:
                 progress.update(1)
-            yield StepRecord(name, s, start, step, frame, distance, volume, mesh if keep_mesh(s, step) else None,
-                             mesh.queries, mesh.dense_queries)
+            yield StepRecord(name, s, start, step, target, distance, volume, surface if keep_mesh(s, step) else None,
+                             surface.queries, surface.dense_queries)
 
 
 # The untrained rows and the method whose untrained model, with the body prior, each one is.
@@ -244,7 +245,7 @@ def untrained_config(kind: str, config: ExperimentConfig) -> ExperimentConfig:
     if kind not in UNTRAINED:
         raise ValueError(f"unknown untrained row {kind!r}; valid: {', '.join(UNTRAINED)}")
     config = config.with_method(UNTRAINED[kind])
-    return dataclasses.replace(config, model=dataclasses.replace(config.model, body_prior=True))
+    return dataclasses.replace(config, model=with_body_prior(config.model))
 
 
 def count_records(cache: Cache, split: str, config: ModelConfig, settings: EvaluationConfig) -> int:

@@ -68,7 +68,7 @@ def fresh_at_stage_2(optimizer: optax.GradientTransformation, opt_state, params,
 def _init_params(key, context: BodyContext, config: ModelConfig):
     heights = jnp.zeros((config.history, context.body.num_vertices))
     poses = jnp.zeros((config.pose_frames, 75))
-    return AutoAvatar(config).init(key, context, heights, poses, jnp.zeros((8, 3)))
+    return AutoAvatar(config).init(key, context, heights, poses)
 
 
 # jit keys its executables on the static config: one compilation per model configuration.
@@ -111,6 +111,10 @@ def named_leaves(tree) -> dict:
     return {leaf_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
+# How the checkpoints of versions before the decoder's own parameter layout name its leaves.
+EARLIER_DECODER = ".decoder.Dense_"
+
+
 class ConfigurationMismatch(ValueError):
     """A checkpoint of another model than the configuration's."""
 
@@ -146,6 +150,10 @@ class Checkpoints:
         saved = self.manager.item_metadata(step)
         where = f"{self.directory / str(step)}"
         missing, unexpected = sorted(set(expected) - set(saved)), sorted(set(saved) - set(expected))
+        if any(EARLIER_DECODER in key for key in unexpected):
+            raise ConfigurationMismatch(f"{where} was written by an earlier version of autoavatar_jax, whose decoder "
+                                        "parameters were laid out by flax's automatic names (Dense_0, WeightNorm_0, "
+                                        "...); this version cannot read them: retrain the run")
         if missing or unexpected:
             raise ConfigurationMismatch(f"{where} does not match the configuration's model: "
                                         + "; ".join([f"key {k} missing" for k in missing[:3]]

@@ -94,8 +94,10 @@ def main():
     add_allocator_flag(parser)
     args = parser.parse_args()
     counts = lambda text: None if text is None else tuple(int(c) for c in text.split(","))  # noqa: E731
-    overrides = dict(model=dict(uv_resolution=args.uv, neighbours=args.neighbours,
-                                decoder_hidden=args.decoder_hidden, body_prior=False if args.no_body_prior else None),
+    model = dict(uv_resolution=args.uv, neighbours=args.neighbours, decoder_hidden=args.decoder_hidden)
+    if args.no_body_prior:
+        model["additions"] = None
+    overrides = dict(model=model,
                      train=dict(stage1_points=counts(args.points), stage2_points=counts(args.rollout_points)))
     results = []
     for preset in args.presets.split(","):

@@ -11,6 +11,7 @@ import numpy as np
 
 from autoavatar_jax import files
 from autoavatar_jax.metrics import closest_distances
+from autoavatar_jax.model.additions import addition_labels
 from autoavatar_jax.model.autoavatar import PAPER_NAMES, ModelConfig
 from autoavatar_jax.render import (
     camera_for,
@@ -30,21 +31,11 @@ METHOD_ORDER = ("Body", "Hold", "Pose", "PoseTCN", "Pose+dPose", "Ours")
 
 
 def row_name(model: ModelConfig) -> str:
-    """A trained model's row in the tables: the paper's name, with each addition to the paper
-    that is on named in brackets: the quick body prior (the last surface held for 'ours', the
-    body for the baselines), head, hands and feet kept at it, its learned retention of the
-    held surface, and the pose derivatives' scale where the method reads them."""
-    additions = []
-    if model.body_prior:
-        additions.append(f"{'hold' if model.method == 'ours' else 'body'} prior")
-    if model.prior_extremities:
-        additions.append("prior on head/hands/feet")
-    if model.retains:
-        additions.append("learned retention")
-    if model.derivative_scale != 1.0 and model.reads_derivatives:
-        additions.append(f"dPose x{model.derivative_scale:g}")
+    """A trained model's row in the tables: the paper's name, with the labels of the additions
+    to the paper that are on in brackets (`additions.addition_labels`)."""
+    labels = addition_labels(model)
     name = PAPER_NAMES[model.method]
-    return f"{name} ({', '.join(additions)})" if additions else name
+    return f"{name} ({', '.join(labels)})" if labels else name
 
 
 # Table 1 of the paper (DFaust, 50002 and 50004): mean scan-to-prediction distance (mm) and

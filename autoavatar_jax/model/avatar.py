@@ -16,24 +16,23 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from autoavatar_jax.model.autoavatar import (
-    AutoAvatar,
+from autoavatar_jax.model import additions as A
+from autoavatar_jax.model.autoavatar import AutoAvatar, ModelConfig
+from autoavatar_jax.model.decoder import (
+    decode_projected,
+    decode_projected_with_partials,
+    decoder_weights,
+    project_features,
+)
+from autoavatar_jax.model.frame import (
     BodyContext,
     Frame,
-    ModelConfig,
     encode_heights,
     frame_geometry,
     frame_neighbours,
     freeze_extremities,
     posed_body,
     posed_frame,
-    with_body_prior,
-)
-from autoavatar_jax.model.decoder import (
-    decode_projected,
-    decode_projected_with_partials,
-    decoder_weights,
-    project_features,
 )
 
 
@@ -51,9 +50,10 @@ class Avatar:
         return AutoAvatar(self.config)
 
     def features(self, heights, poses):
-        """Per-vertex features (N,C') of the frame predicted from heights (T,N) and poses
-        (config.pose_frames,75), the last being the predicted frame's (`AutoAvatar.encode`)."""
-        return self.net.apply(self.params, self.context, heights, poses, method=AutoAvatar.encode)
+        """Per-vertex features (N, config.feature_width) of the frame predicted from heights
+        (T,N) and poses (config.pose_frames,75), the last being the predicted frame's
+        (`AutoAvatar.features`)."""
+        return self.net.apply(self.params, self.context, heights, poses, method=AutoAvatar.features)
 
     def frame(self, heights, poses, reference=None, hold=True) -> Frame:
         """The Frame predicted from heights (T,N) and poses (config.pose_frames,75); with
@@ -67,14 +67,16 @@ class Avatar:
         return dataclasses.replace(frame, features=jnp.where(hold, held, frame.features))
 
     def sdf(self, frame: Frame, points):
-        """The SDF (P,) of a frame at world points (P,3); the decoder only."""
+        """The SDF (P,) of a frame at world points (P,3) (Sec. 3.3 of the paper): the k nearest
+        observers of each point in the root frame, their (distance, cosine) and features,
+        through the decoder; the additions, when on, finish it (`additions.finish_sdf`)."""
         indices = frame_neighbours(frame, points, self.config.neighbours)
         distance, cosine = frame_geometry(frame, points, indices)
-        weights, projected, prior_features = self._decoder_inputs(frame)
-        sdf = decode_projected(weights, projected[indices], distance, cosine)
-        if prior_features is None:
+        weights = decoder_weights(self.params["params"]["decoder"])
+        sdf = decode_projected(weights, project_features(weights, frame.features)[indices], distance, cosine)
+        if self.config.additions is None:
             return sdf
-        return with_body_prior(self.config, sdf, distance, cosine, prior_features[indices])
+        return A.finish_sdf(self.config, sdf, distance, cosine, frame.features[indices])
 
     def sdf_and_gradient(self, frame: Frame, points):
         """The SDF (P,) of a frame at world points (P,3) and its spatial gradient (P,3), what
@@ -82,28 +84,14 @@ class Avatar:
         (`decode_projected_with_partials`), pulled back through the query's geometry."""
         indices = frame_neighbours(frame, points, self.config.neighbours)
         (distance, cosine), geometry_pullback = jax.vjp(lambda p: frame_geometry(frame, p, indices), points)
-        weights, projected, prior_features = self._decoder_inputs(frame)
-        sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected[indices], distance, cosine)
-        if prior_features is not None:
-            def combined(decoded, distance, cosine):
-                return with_body_prior(self.config, decoded, distance, cosine, prior_features[indices])
-
-            sdf, pullback = jax.vjp(combined, sdf, distance, cosine)
-            d_decoded, prior_distance, prior_cosine = pullback(jnp.ones_like(sdf))
-            d_distance = d_decoded[:, None] * d_distance + prior_distance
-            d_cosine = d_decoded[:, None] * d_cosine + prior_cosine
+        weights = decoder_weights(self.params["params"]["decoder"])
+        projected = project_features(weights, frame.features)[indices]
+        sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected, distance, cosine)
+        if self.config.additions is not None:
+            sdf, d_distance, d_cosine = A.finish_sdf_and_partials(self.config, sdf, d_distance, d_cosine, distance,
+                                                                  cosine, frame.features[indices])
         (gradient,) = geometry_pullback((d_distance, d_cosine))
         return sdf, gradient
-
-    def _decoder_inputs(self, frame: Frame):
-        """The decoder's weights, the frame's observer features through the first layer's
-        feature half (M,H), and the body prior's channels of the observers (M,1) or (M,2)
-        (`with_body_prior`; None without the prior); `AutoAvatar.decode` is the same decoder
-        written as one flax call."""
-        weights = decoder_weights(self.params["params"]["decoder"])
-        c = self.config
-        prior_features = frame.features[:, c.feature_channels:] if c.body_prior else None
-        return weights, project_features(weights, frame.features), prior_features
 
     def encode(self, frame: Frame, guess=None, guess_half_width: float = 0.0):
         """The frame's surface as signed heights (N,) along its own posed body's normals;
@@ -166,7 +154,7 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
     # Held extremities read the first step's observer features; without the hold nothing is carried.
     reference = None
     if hold_extremities:
-        reference = jnp.zeros((avatar.context.observers.shape[0], avatar.config.frame_channels), history.dtype)
+        reference = jnp.zeros((avatar.context.observers.shape[0], avatar.config.feature_width), history.dtype)
 
     def step(carry, r):
         heights, reference = carry

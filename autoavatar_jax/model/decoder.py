@@ -1,6 +1,11 @@
 """Articulation-aware SDF decoding: a query point reads the features of its k nearest
 observer vertices through rotation-invariant (distance, cosine) encodings, and a PointNet-like
 MLP pools them with learned soft weights into one signed distance.
+
+One implementation, with its parameters in a layout of its own (`init_decoder`): the query
+enters through (distance, cosine) per neighbour, the features through the first layer's feature
+rows, applied once per observer (`project_features`); `decode_projected_with_partials` adds the
+partials in distance and cosine, written out, that the IGR loss's spatial gradient reads.
 """
 
 from __future__ import annotations
@@ -9,7 +14,6 @@ import functools
 import math
 from typing import NamedTuple
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
@@ -17,7 +21,7 @@ NUM_FREQUENCIES = 4
 GEOMETRY_CHANNELS = 2 + 4 * NUM_FREQUENCIES
 KNN_CHUNK = 4096
 SOFTPLUS_BETA = 100.0
-# flax.linen.WeightNorm's default epsilon under the squared norm.
+# Under the squared norm of weight normalisation, as flax.linen.WeightNorm's default.
 WEIGHT_NORM_EPSILON = 1e-12
 
 
@@ -101,35 +105,41 @@ def neighbour_geometry(queries, observers, normals, indices, eps: float = 1e-6):
     return distance, cosine
 
 
-class SDFDecoder(nn.Module):
-    """(P,k,C) neighbour features, (P,k) distances and cosines -> SDF (P,).
+def init_decoder(key, feature_channels: int, hidden: int, zero_output: bool = False) -> dict:
+    """Fresh decoder parameters for C = feature_channels features and width H = hidden: a dict
+    with fixed keys (G = GEOMETRY_CHANNELS, the Fourier-encoded distance and cosine)
 
-    82 -> 128 -> 128 (weight-normalised, Softplus beta=100) per neighbour, a linear pooling
-    logit softmaxed over the k neighbours, the weighted average, then 128 -> 128 -> 1.
-    """
+        first (G+C,H), first_scale (H,), first_bias (H,)    per neighbour, weight-normalised
+        hidden (H,H), hidden_scale (H,), hidden_bias (H,)   per neighbour, weight-normalised
+        pool (H,), pool_bias ()                             the pooling logit
+        head (H,H), head_scale (H,), head_bias (H,)         per point, weight-normalised
+        out (H,), out_bias ()                               the signed distance
 
-    hidden: int = 128
-    feature_channels: int = 64
-    # A residual on top of a prior starts at exactly zero, so training starts from the prior.
-    zero_output: bool = False
+    Kernels are lecun-normal and biases zero; a weight-normalised kernel's columns are stored
+    at unit norm with unit scales, so the kernel applied at initialisation is the stored one
+    (as flax's WeightNorm initialises). zero_output starts the output layer at zero: a residual
+    on top of a prior then starts at exactly zero, so training starts from the prior."""
+    first_key, hidden_key, pool_key, head_key, out_key = jax.random.split(key, 5)
+    lecun = jax.nn.initializers.lecun_normal()
 
-    @nn.compact
-    def __call__(self, features, distance, cosine):
-        geometry = fourier_encode(jnp.stack([cosine, distance], axis=-1))
-        x = jnp.concatenate([geometry, features[..., : self.feature_channels]], axis=-1)
-        x = softplus(nn.WeightNorm(nn.Dense(self.hidden))(x))
-        x = softplus(nn.WeightNorm(nn.Dense(self.hidden))(x))
-        logits = nn.Dense(1)(x)[..., 0]
-        weights = jax.nn.softmax(logits, axis=-1)
-        pooled = jnp.einsum("...k,...kc->...c", weights, x)
-        pooled = softplus(nn.WeightNorm(nn.Dense(self.hidden))(pooled))
-        init = nn.initializers.zeros if self.zero_output else nn.initializers.lecun_normal()
-        return nn.Dense(1, kernel_init=init)(pooled)[..., 0]
+    def normalised(key, name: str, fan_in: int) -> dict:
+        kernel = lecun(key, (fan_in, hidden), jnp.float32)
+        kernel = kernel * jax.lax.rsqrt(jnp.sum(kernel * kernel, axis=0) + WEIGHT_NORM_EPSILON)
+        return {name: kernel, f"{name}_scale": jnp.ones((hidden,)), f"{name}_bias": jnp.zeros((hidden,))}
+
+    out = jnp.zeros((hidden,)) if zero_output else lecun(out_key, (hidden, 1), jnp.float32)[:, 0]
+    return {
+        **normalised(first_key, "first", GEOMETRY_CHANNELS + feature_channels),
+        **normalised(hidden_key, "hidden", hidden),
+        "pool": lecun(pool_key, (hidden, 1), jnp.float32)[:, 0], "pool_bias": jnp.zeros(()),
+        **normalised(head_key, "head", hidden),
+        "out": out, "out_bias": jnp.zeros(()),
+    }
 
 
 class DecoderWeights(NamedTuple):
-    """`SDFDecoder`'s parameters as the matrices it applies, weight normalisation done: the
-    first layer split into its geometry rows (18,H) and feature rows (C,H), the hidden layer
+    """The decoder's parameters as the matrices it applies, weight normalisation done: the
+    first layer split into its geometry rows (G,H) and feature rows (C,H), the hidden layer
     (H,H), the pooling logit (H,) and the head (H,H) and output (H,) with their biases."""
 
     geometry: jax.Array
@@ -145,21 +155,20 @@ class DecoderWeights(NamedTuple):
     out_bias: jax.Array
 
 
-def _weight_normalised(dense, scale):
-    kernel = dense["kernel"]
-    return scale * kernel * jax.lax.rsqrt(jnp.sum(kernel * kernel, axis=0) + WEIGHT_NORM_EPSILON), dense["bias"]
+def _weight_normalised(params: dict, name: str):
+    kernel = params[name]
+    return params[f"{name}_scale"] * kernel * jax.lax.rsqrt(jnp.sum(kernel * kernel, axis=0) + WEIGHT_NORM_EPSILON)
 
 
-def decoder_weights(params) -> DecoderWeights:
-    """The `DecoderWeights` of an `SDFDecoder`'s parameter tree (its 'params' collection)."""
-    first, bias = _weight_normalised(params["Dense_0"], params["WeightNorm_0"]["Dense_0/kernel/scale"])
-    hidden, hidden_bias = _weight_normalised(params["Dense_1"], params["WeightNorm_1"]["Dense_1/kernel/scale"])
-    head, head_bias = _weight_normalised(params["Dense_3"], params["WeightNorm_2"]["Dense_3/kernel/scale"])
+def decoder_weights(params: dict) -> DecoderWeights:
+    """The `DecoderWeights` of decoder parameters laid out as `init_decoder`'s."""
+    first = _weight_normalised(params, "first")
     return DecoderWeights(
-        geometry=first[:GEOMETRY_CHANNELS], features=first[GEOMETRY_CHANNELS:], bias=bias,
-        hidden=hidden, hidden_bias=hidden_bias,
-        pool=params["Dense_2"]["kernel"][:, 0], pool_bias=params["Dense_2"]["bias"][0],
-        head=head, head_bias=head_bias, out=params["Dense_4"]["kernel"][:, 0], out_bias=params["Dense_4"]["bias"][0],
+        geometry=first[:GEOMETRY_CHANNELS], features=first[GEOMETRY_CHANNELS:], bias=params["first_bias"],
+        hidden=_weight_normalised(params, "hidden"), hidden_bias=params["hidden_bias"],
+        pool=params["pool"], pool_bias=params["pool_bias"],
+        head=_weight_normalised(params, "head"), head_bias=params["head_bias"],
+        out=params["out"], out_bias=params["out_bias"],
     )
 
 
@@ -197,9 +206,20 @@ def _pool_and_head(weights: DecoderWeights, x2):
 
 
 def decode_projected(weights: DecoderWeights, projected, distance, cosine):
-    """`SDFDecoder` from projected neighbour features (P,k,H) (`project_features` gathered)
-    and (P,k) distances and cosines -> SDF (P,)."""
+    """The decoder from projected neighbour features (P,k,H) (`project_features` gathered)
+    and (P,k) distances and cosines -> SDF (P,): Fourier features of (cosine, distance), two
+    weight-normalised Softplus(beta=100) layers per neighbour, a softmax over the k neighbours
+    of a linear pooling logit, the pooled average, a weight-normalised Softplus head and a
+    linear output."""
     return _pool_and_head(weights, _per_neighbour(weights, projected, distance, cosine)[0])
+
+
+def decode(params: dict, neighbour_features, distance, cosine):
+    """The decoder (`init_decoder`'s parameters) at (P,k,C') neighbour features, of which the
+    first C are read, and (P,k) distances and cosines -> SDF (P,)."""
+    weights = decoder_weights(params)
+    return decode_projected(weights, neighbour_features[..., : weights.features.shape[0]] @ weights.features,
+                            distance, cosine)
 
 
 def decode_projected_with_partials(weights: DecoderWeights, projected, distance, cosine):
