@@ -9,21 +9,14 @@ import scipy.spatial
 from scipy.spatial.transform import Rotation
 
 from autoavatar_jax.body.model import lbs, vertex_normals
-from autoavatar_jax.model.autoavatar import (
-    METHODS,
-    RETENTION_SLOPE,
-    AutoAvatar,
-    ModelConfig,
-    body_distance,
-    build_context,
-    frame_neighbours,
-    frame_sdf,
-    freeze_extremities,
-    posed_frame,
-)
+from autoavatar_jax.configs import DEPARTURES_FROM_ORIGINAL, config_from_json, get_config
+from autoavatar_jax.model.additions import RETENTION_SLOPE, Additions, body_distance
+from autoavatar_jax.model.autoavatar import METHODS, AutoAvatar, ModelConfig, build_context
 from autoavatar_jax.model.avatar import Avatar
-from autoavatar_jax.model.decoder import SDFDecoder, neighbour_geometry
+from autoavatar_jax.model.decoder import decode, init_decoder, neighbour_geometry
+from autoavatar_jax.model.frame import frame_neighbours, frame_sdf, freeze_extremities, posed_frame
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
+from autoavatar_jax.runs import Checkpoints, TrainState
 
 from helpers import perturbed
 
@@ -38,25 +31,45 @@ def context16(small_body):
 def prior_model(context16, small_body):
     """'ours' with the body prior at UV 16: (config, net, untrained parameters)."""
     model, _ = small_body
-    config = ModelConfig(uv_resolution=16, body_prior=True)
+    config = ModelConfig(uv_resolution=16, additions=Additions())
     net = AutoAvatar(config)
     heights = jnp.zeros((config.history, model.num_vertices))
     poses = jnp.zeros((config.pose_frames, 75))
-    return config, net, jax.jit(net.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
+    return config, net, jax.jit(net.init)(jax.random.key(0), context16, heights, poses)
+
+
+def with_additions(config: ModelConfig, **changes) -> ModelConfig:
+    return dataclasses.replace(config, additions=dataclasses.replace(config.additions, **changes))
 
 
 def test_config_channels_and_validation():
-    assert ModelConfig().unet_channels == 131  # the paper: 3 + 32 * 4
-    assert ModelConfig(method="pose").unet_channels == 32
-    assert ModelConfig(method="pose_dpose").unet_channels == 128
+    paper = ModelConfig()
+    assert paper.additions is None
+    assert paper.unet_input_channels == 131  # the paper: 3 + 32 * 4
+    assert paper.unet_output_channels == paper.feature_width == 64
+    assert ModelConfig(method="pose").unet_input_channels == 32
+    assert ModelConfig(method="pose_dpose").unet_input_channels == 128
     assert ModelConfig(method="pose_tcn").pose_frames == 16
     with pytest.raises(ValueError, match="unknown method 'snarf'"):
         ModelConfig(method="snarf")
     with pytest.raises(ValueError, match="multiple of 16"):
         ModelConfig(uv_resolution=100)
-    assert ModelConfig(body_prior=True, prior_extremities=True).frame_channels == 66
+    # The UNet writes the residual and the retention beyond C; the features carry the offsets
+    # and the weight of what is learned.
+    everything = ModelConfig(additions=dict(learned_retention=True, prior_extremities=True))
+    assert everything.additions == Additions(learned_retention=True, prior_extremities=True)
+    assert (everything.unet_output_channels, everything.feature_width) == (66, 66)
+    assert dataclasses.replace(everything, method="pose").unet_output_channels == 65
+    scale_only = ModelConfig(additions=Additions(body_prior=False, derivative_scale=60.0))
+    assert (scale_only.unet_output_channels, scale_only.feature_width) == (64, 64)
     with pytest.raises(ValueError, match="prior_extremities .* needs body_prior=True"):
-        ModelConfig(prior_extremities=True)
+        Additions(body_prior=False, prior_extremities=True)
+    with pytest.raises(ValueError, match="prior_width must be > 0"):
+        Additions(prior_width=0.0)
+    with pytest.raises(TypeError, match="body_prior_width"):
+        ModelConfig(additions=dict(body_prior_width=0.01))
+    with pytest.raises(ValueError, match="model.additions must be None, an Additions or a dict"):
+        ModelConfig(additions=True)
 
 
 # What each method reads, by pose index into its window (the last is the predicted frame's).
@@ -80,7 +93,7 @@ def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body
     heights = 0.01 * jax.random.normal(jax.random.key(0), (config.history, n))
     poses = 0.2 * jax.random.normal(jax.random.key(1), (frames, 75))
     queries = model.v_template[:: n // 64][:64] + 0.01
-    params = perturbed(jax.jit(net.init)(jax.random.key(3), context16, heights, poses, queries), 4, 1e-2)
+    params = perturbed(jax.jit(net.init)(jax.random.key(3), context16, heights, poses), 4, 1e-2)
     # One variant per input: the base, heights moved, then each pose's rotations moved in turn
     # (joints 1-23, so the root frame and hence the decoder's geometry stay put).
     bend = jnp.zeros(75).at[6:].set(0.3)
@@ -108,7 +121,7 @@ def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body
         else:
             assert feature_change == 0.0 and sdf_change == 0.0, (method, name, feature_change, sdf_change)
     with pytest.raises(ValueError, match="poses per prediction"):
-        net.apply(params, context16, heights, poses[:-1], method=AutoAvatar.encode)
+        net.apply(params, context16, heights, poses[:-1], method=AutoAvatar.features)
 
 
 def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
@@ -119,10 +132,8 @@ def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
     config = ModelConfig(method="pose", uv_resolution=16)
     n = model.num_vertices
     features = jax.random.normal(jax.random.key(0), (n, 64))
-    mlp = SDFDecoder(hidden=config.decoder_hidden)
-    geometry = jnp.zeros((1, config.neighbours))
-    mlp_params = mlp.init(jax.random.key(1), jnp.zeros((1, config.neighbours, 64)), geometry, geometry)
-    decoder = lambda f, d, c: mlp.apply(mlp_params, f, d, c)  # noqa: E731
+    decoder_params = init_decoder(jax.random.key(1), config.feature_channels, config.decoder_hidden)
+    decoder = functools.partial(decode, decoder_params)
     rest = jnp.zeros(75).at[9:].set(0.1 * jax.random.normal(jax.random.key(2), (66,)))
     rotation = Rotation.from_rotvec([0.5, -1.2, 0.3])
     moved = rest.at[:3].set(jnp.array([0.2, -0.1, 0.4])).at[3:6].set(jnp.asarray(rotation.as_rotvec(), jnp.float32))
@@ -140,18 +151,15 @@ def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
     np.testing.assert_allclose(got, expected, atol=2e-5)
 
 
-def test_avatar_sdf_gradient_and_loss_gradient_equal_the_flax_formulation(context16, small_body, prior_model):
-    """`Avatar.sdf_and_gradient` (the step's decoder: weights normalised once, the first
-    layer's feature rows per observer, the query partials written out; the body prior on, so
-    its branch is covered too) against the flax decoder (`AutoAvatar.decode`) through
-    `frame_sdf` with reverse-mode autodiff: the SDF, its spatial gradient, and the parameter
-    and feature gradients of the IGR loss; with prior_extremities, whose fading of the
-    decoder is a function of the query too. (`Avatar.sdf` against the flax decoder:
-    tests/test_evaluate.py.)"""
+def test_avatar_sdf_gradient_and_loss_gradient_equal_autodiff_of_the_sdf(context16, small_body, prior_model):
+    """`Avatar.sdf_and_gradient` (the query partials written out, the body prior's on top:
+    `additions.finish_sdf_and_partials`) against reverse-mode autodiff of `Avatar.sdf`: the
+    SDF, its spatial gradient, and the parameter and feature gradients of the IGR loss; with
+    prior_extremities, whose fading of the decoder is a function of the query too. (The
+    decoder's forward against a float64 numpy one: tests/test_model_features.py.)"""
     model, _ = small_body
     config, _, params = prior_model
-    config = dataclasses.replace(config, prior_extremities=True)
-    net = AutoAvatar(config)
+    config = with_additions(config, prior_extremities=True)
     params = perturbed(params, 5, 3e-2)
     n = model.num_vertices
     heights = 0.005 * jax.random.normal(jax.random.key(0), (config.history, n))
@@ -162,8 +170,7 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_the_flax_formulation(contex
     normals = jax.random.normal(jax.random.key(4), (96, 3))
 
     def reference(params, frame, points):
-        decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
-        return sdf_and_gradient(lambda x: frame_sdf(decode, frame, x, config.neighbours), points)
+        return sdf_and_gradient(functools.partial(Avatar(params, context16, config).sdf, frame), points)
 
     def fast(params, frame, points):
         return Avatar(params, context16, config).sdf_and_gradient(frame, points)
@@ -186,7 +193,7 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_the_flax_formulation(contex
         np.testing.assert_allclose(g, e, atol=1e-4 * float(jnp.abs(e).max()) + 1e-6, err_msg=jax.tree_util.keystr(path))
     # Every decoder parameter is live, bar the pooling logit's bias: a softmax ignores a shift.
     decoder = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(got[0]["params"]["decoder"])}
-    assert all(float(jnp.abs(v).max()) > 1e-5 for k, v in decoder.items() if "Dense_2']['bias" not in k), decoder.keys()
+    assert all(float(jnp.abs(v).max()) > 1e-5 for k, v in decoder.items() if k != "['pool_bias']"), decoder.keys()
 
 
 def test_prior_extremities_keep_head_hands_and_feet_at_the_prior(context16, small_body, prior_model):
@@ -194,13 +201,13 @@ def test_prior_extremities_keep_head_hands_and_feet_at_the_prior(context16, smal
     heights (times no retention, plus no residual) on head, hands and feet, and decodes the
     untrained model's SDF wherever all neighbours are there; elsewhere it has moved off it."""
     model, _ = small_body
-    config = dataclasses.replace(prior_model[0], learned_retention=True, prior_extremities=True)
+    config = with_additions(prior_model[0], learned_retention=True, prior_extremities=True)
     net = AutoAvatar(config)
     n = model.num_vertices
     latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
     heights = jnp.zeros((config.history, n)).at[-1].set(latest)
     poses = 0.2 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
-    untrained = jax.jit(net.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
+    untrained = jax.jit(net.init)(jax.random.key(0), context16, heights, poses)
     live = perturbed(untrained, 6, 3e-2)
     points = model.v_template + 0.005 * jax.random.normal(jax.random.key(2), model.v_template.shape)
 
@@ -277,7 +284,7 @@ def test_the_body_prior_keeps_a_finger_thin_part_its_own_size():
         return rho[np.argmax(outside)]
 
     directions = (0.0, np.pi / per_ring)  # through an observer column, and between two
-    default = [surface_radius(ModelConfig().prior_width, ModelConfig().prior_width_growth, d) for d in directions]
+    default = [surface_radius(Additions().prior_width, Additions().prior_width_growth, d) for d in directions]
     wide = [surface_radius(0.02, 0.0, d) for d in directions]
     assert max(abs(r - radius) for r in default) < 3e-3, default
     assert min(wide) - radius > 6e-3, wide
@@ -304,7 +311,7 @@ def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_bod
     # The decoder's path is second order at step 0: only its last layer moves.
     decoder = {layer: sum(float(jnp.sum(g**2)) for g in jax.tree_util.tree_leaves(leaves))
                for layer, leaves in gradient["decoder"].items()}
-    assert decoder["Dense_4"] > 0.0 and decoder["Dense_0"] == 0.0
+    assert decoder["out"] > 0.0 and decoder["first"] == 0.0
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -326,8 +333,8 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     up = model.v_template[:, 1]
     smooth = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
     parameters = {}  # the blend width is no parameter: one initialisation a method
-    for width in (ModelConfig().prior_width, 0.02):
-        config = ModelConfig(uv_resolution=16, body_prior=True, prior_width=width)
+    for width in (Additions().prior_width, 0.02):
+        config = ModelConfig(uv_resolution=16, additions=Additions(prior_width=width))
         context = build_context(model, layout, config)
         latest = jnp.where(up > jnp.percentile(up, 90), config.h_min, smooth)
         heights = jnp.zeros((config.history, n)).at[-1].set(latest)
@@ -340,7 +347,7 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
             method_config = dataclasses.replace(config, method=method)
             if method not in parameters:
                 net = AutoAvatar(method_config)
-                parameters[method] = jax.jit(net.init)(jax.random.key(0), context, heights, poses, jnp.zeros((4, 3)))
+                parameters[method] = jax.jit(net.init)(jax.random.key(0), context, heights, poses)
             uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
             error, error_uncalibrated = (
                 np.median(np.abs(np.asarray(_reencode(method_config, parameters[method], c, heights, poses) - target)))
@@ -359,15 +366,15 @@ def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context
     here); with that channel's output bias at b they are scaled by 2 sigmoid(RETENTION_SLOPE
     tanh(b)), whose slope at b = 0 makes the channel's gradient first order from step 0."""
     model, _ = small_body
-    config = dataclasses.replace(prior_model[0], learned_retention=True)
+    config = with_additions(prior_model[0], learned_retention=True)
     retaining = AutoAvatar(config)
     n = model.num_vertices
     latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
     heights = jnp.zeros((config.history, n)).at[-1].set(latest)
     poses = jnp.zeros((config.pose_frames, 75))
-    params = jax.jit(retaining.init)(jax.random.key(0), context16, heights, poses, jnp.zeros((4, 3)))
+    params = jax.jit(retaining.init)(jax.random.key(0), context16, heights, poses)
     assert params["params"]["unet"]["out_conv"]["bias"].shape == (config.feature_channels + 2,)
-    encode = jax.jit(lambda params, heights: retaining.apply(params, context16, heights, poses, method="encode"))
+    encode = jax.jit(lambda params, heights: retaining.apply(params, context16, heights, poses, method="features"))
     np.testing.assert_allclose(encode(params, heights)[:, -1], latest, atol=1e-7)
 
     bias = 0.02
@@ -378,4 +385,44 @@ def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context
     np.testing.assert_allclose(encode(scaled, heights)[:, -1], retention * latest, rtol=1e-5)
 
     with pytest.raises(ValueError, match="learned_retention .* needs body_prior=True"):
-        ModelConfig(learned_retention=True)
+        Additions(body_prior=False, learned_retention=True)
+
+
+def test_a_run_record_written_before_the_additions_nested_loads():
+    """An old record's flat addition fields move into model.additions; a record with the
+    paper's values (no body prior, dPose x1) becomes the paper's model."""
+    record = get_config("quick").to_json()
+    assert record["model"]["additions"]["derivative_scale"] == 60.0
+    flat = {**{k: v for k, v in record["model"].items() if k != "additions"}, **record["model"]["additions"]}
+    old = {**record, "model": flat}
+    assert config_from_json(old) == config_from_json(record) == get_config("quick")
+    paper = {**flat, "body_prior": False, "learned_retention": False, "prior_extremities": False,
+             "derivative_scale": 1.0}
+    assert config_from_json({**record, "model": paper}).model.additions is None
+    scaled = config_from_json({**record, "model": {**paper, "derivative_scale": 60.0}}).model.additions
+    assert scaled == Additions(body_prior=False, derivative_scale=60.0)
+    assert get_config("quick", model=dict(additions=None)).model.additions is None
+    assert get_config("paper", model=dict(additions=dict(derivative_scale=30.0))).model.additions == Additions(
+        derivative_scale=30.0)
+
+
+def test_a_checkpoint_of_the_earlier_decoder_layout_is_refused_as_such(tmp_path):
+    """Checkpoints whose decoder leaves carry flax's automatic names are refused with a message
+    that says the run must be retrained."""
+    def state(decoder):
+        return TrainState(params={"params": {"decoder": decoder}}, opt_state=(), step=jnp.ones((), jnp.int32),
+                          key=jnp.zeros((2,), jnp.uint32), nonfinite=jnp.zeros((), jnp.int32))
+
+    with Checkpoints(tmp_path) as checkpoints:
+        checkpoints.save(state({"Dense_0": {"kernel": jnp.ones((3, 2))}}))
+        with pytest.raises(ValueError, match="earlier version of autoavatar_jax.*retrain the run"):
+            checkpoints.restore(state({"first": jnp.ones((3, 2))}))
+
+
+def test_departures_from_the_original_name_fields_of_the_paper_preset():
+    paper = get_config("paper")
+    assert DEPARTURES_FROM_ORIGINAL
+    for path, why in DEPARTURES_FROM_ORIGINAL.items():
+        section, field = path.split(".")
+        assert hasattr(getattr(paper, section), field) and why, path
+    assert paper.evaluation.warm_bracket > 0.0 and paper.model.height_max_steps == 4

@@ -19,17 +19,11 @@ from autoavatar_jax.evaluate import (
     summarise,
 )
 from autoavatar_jax.metrics import inside_fractions, scan_inside
-from autoavatar_jax.model.autoavatar import (
-    AutoAvatar,
-    ModelConfig,
-    build_context,
-    encode_heights,
-    frame_sdf,
-    freeze_extremities,
-    posed_frame,
-)
+from autoavatar_jax.model.additions import Additions
+from autoavatar_jax.model.autoavatar import AutoAvatar, ModelConfig, build_context
 from autoavatar_jax.model.avatar import Avatar
-from autoavatar_jax.model.decoder import SDFDecoder
+from autoavatar_jax.model.decoder import init_decoder
+from autoavatar_jax.model.frame import encode_heights, freeze_extremities, posed_frame
 
 from helpers import perturbed
 
@@ -54,7 +48,7 @@ def _live_avatar(small_body, method):
     context = build_context(model, layout, config)
     n = model.num_vertices
     params = jax.jit(AutoAvatar(config).init)(jax.random.key(0), context, jnp.zeros((3, n)),
-                                              jnp.zeros((config.pose_frames, 75)), jnp.zeros((4, 3)))
+                                              jnp.zeros((config.pose_frames, 75)))
     return Avatar(perturbed(params, 1, 1e-2), context, config)
 
 
@@ -78,18 +72,18 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
     assert predicted.shape == (2, horizon, n)
     assert result.frames.features.shape[:2] == (2, horizon) and result.frames.vertices.shape == (2, horizon, n, 3)
 
-    # Start 6, step by step by hand, from the network's own encode and decode: ground truth
-    # 3..5 first, then the predictions; the extremities held on the vertices, not the observers.
+    # Start 6, step by step by hand, from the network's own features and the avatar's SDF:
+    # ground truth 3..5 first, then the predictions; the extremities held on the vertices, not
+    # the observers.
     net = AutoAvatar(config)
-    decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
     queries = jnp.asarray(context.body.v_template[::40] + 0.01)
 
     @jax.jit
     def by_hand(history, window, first, frozen):
-        features = net.apply(params, context, history, window, method=AutoAvatar.encode)
+        features = net.apply(params, context, history, window, method=AutoAvatar.features)
         features = jnp.where(frozen, freeze_extremities(features, first, context.extremity), features)
         frame = posed_frame(context, window[-1], features)
-        sdf = lambda points: frame_sdf(decode, frame, points, config.neighbours)  # noqa: E731
+        sdf = lambda points: avatar.sdf(frame, points)  # noqa: E731
         return features, encode_heights(sdf, frame.vertices, frame.normals, config), sdf(queries)
 
     decoded = jax.jit(lambda frame: avatar.sdf(frame, queries))
@@ -119,14 +113,13 @@ def test_warm_bracketed_encoding_equals_the_full_bracket_on_the_body_prior(small
     iterations (the quick preset's 4) the two also differ where neither has converged. (The
     fallback where the guess misses: tests/test_heights.py.)"""
     model, layout = small_body
-    config = ModelConfig(method="ours", uv_resolution=16, neighbours=8, decoder_hidden=32, body_prior=True,
+    config = ModelConfig(method="ours", uv_resolution=16, neighbours=8, decoder_hidden=32, additions=Additions(),
                          height_max_steps=32)
     # The decoder reads no prior bias, so the context need not measure it.
-    context = build_context(model, layout, dataclasses.replace(config, body_prior=False))
-    k, channels = config.neighbours, config.frame_channels
-    decoder = SDFDecoder(config.decoder_hidden, config.feature_channels, zero_output=True)
-    params = {"params": {"decoder": decoder.init(jax.random.key(0), jnp.zeros((1, k, channels)), jnp.ones((1, k)),
-                                                 jnp.zeros((1, k)))["params"]}}
+    context = build_context(model, layout, dataclasses.replace(config, additions=None))
+    channels = config.feature_width
+    decoder = init_decoder(jax.random.key(0), config.feature_channels, config.decoder_hidden, zero_output=True)
+    params = {"params": {"decoder": decoder}}
     avatar = Avatar(params, context, config)
     rest = np.asarray(model.v_template)
 

@@ -62,7 +62,7 @@ def test_the_size_flags_reach_the_training_runs(tiny_experiment):
         assert config.train.stage1_points == (64, 64, 32) and config.train.stage2_points == (32, 32, 16)
         assert (config.train.stage1_steps, config.train.stage2_steps) == (3, 2)
         # Everything else is the quick preset's, and the experiment records the same tree.
-        assert config.model.neighbours == get_config("quick").model.neighbours and config.model.body_prior
+        assert config.model.neighbours == get_config("quick").model.neighbours and config.model.additions.body_prior
         assert {**config.to_json(), "model": {**config.to_json()["model"], "method": "ours"}} == recorded
 
 
@@ -79,13 +79,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     from autoavatar_jax.data.cache import Cache
     from autoavatar_jax.meshing import grid_for_box
     from autoavatar_jax.metrics import cube_offsets, inside_fractions, scan_inside, volume_change_mse
-    from autoavatar_jax.model.autoavatar import (
-        AutoAvatar,
-        encode_heights,
-        frame_sdf,
-        freeze_extremities,
-        posed_frame,
-    )
+    from autoavatar_jax.model.autoavatar import AutoAvatar, encode_heights, freeze_extremities, posed_frame
     from autoavatar_jax.runs import load_run
 
     out = tiny_experiment
@@ -96,14 +90,11 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     arrays = cache.arrays("chicken_wings")
     poses, heights = np.asarray(arrays["poses"]), np.asarray(arrays["heights"])
 
-    def decode(*args):
-        return net.apply(params, *args, method=AutoAvatar.decode)
-
     def sdf_of(features, pose):
         frame = posed_frame(context, pose, features)
-        return lambda points: frame_sdf(decode, frame, points, model_config.neighbours)
+        return lambda points: avatar.sdf(frame, points)
 
-    encode = jax.jit(lambda history, window: net.apply(params, context, history, window, method=AutoAvatar.encode))
+    encode = jax.jit(lambda history, window: net.apply(params, context, history, window, method=AutoAvatar.features))
     # Step 1 predicts frame 10 from the ground truth of frames 7-9; step 2 frame 11 from 8, 9
     # and step 1's re-encoded prediction (bracketed near frame 9's heights first, as the
     # evaluation does), head, hands and feet held at step 1's features.
@@ -390,9 +381,13 @@ def test_row_names_say_which_additions_to_the_paper_are_on():
     assert quick == {"ours": OURS_ROW, "pose": f"Pose (body prior, {extremities})",
                      "pose_dpose": f"Pose+dPose (body prior, {extremities}, dPose x60)"}
     # The hold prior alone, without the learned retention; only a model that holds heights has one.
-    holding = dataclasses.replace(get_config("quick").model, learned_retention=False, prior_extremities=False)
+    quick_model = get_config("quick").model
+    holding = dataclasses.replace(quick_model, additions=dataclasses.replace(
+        quick_model.additions, learned_retention=False, prior_extremities=False))
     assert report.row_name(holding) == "Ours (hold prior, dPose x60)"
-    assert report.row_name(dataclasses.replace(holding, method="pose", learned_retention=True)) == "Pose (body prior)"
+    retaining = dataclasses.replace(holding, method="pose", additions=dataclasses.replace(
+        holding.additions, learned_retention=True))
+    assert report.row_name(retaining) == "Pose (body prior)"
     rows = [*quick.values(), "Hold (untrained)", "Body (untrained)", "Pose+dPose"]
     assert report._ordered(rows) == ["Body (untrained)", "Hold (untrained)", quick["pose"], "Pose+dPose",
                                      quick["pose_dpose"], OURS_ROW]

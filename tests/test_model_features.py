@@ -11,11 +11,13 @@ from autoavatar_jax.body.model import SMPL_PARENTS
 from autoavatar_jax.body.observers import joint_association
 from autoavatar_jax.model import features as F
 from autoavatar_jax.model.decoder import (
-    SDFDecoder,
+    GEOMETRY_CHANNELS,
+    decode,
     decode_projected,
     decode_projected_with_partials,
     decoder_weights,
     fourier_encode,
+    init_decoder,
     knn,
     neighbour_geometry,
     project_features,
@@ -141,27 +143,45 @@ def test_knn_takes_the_nearest_blocks_exactly_on_a_surface():
 
 @pytest.fixture(scope="module")
 def cloud_decoder():
-    """A decoder (paper widths) with random output layers over 64 observers of a 0.2 m cloud;
-    sdf(params, queries, observers, normals) -> (P,)."""
+    """Decoder parameters (paper widths) with a random output layer over 64 observers of a
+    0.2 m cloud; sdf(params, queries, observers, normals) -> (P,)."""
     observers = jax.random.normal(jax.random.key(3), (64, 3)) * 0.2
     normals = observers / jnp.linalg.norm(observers, axis=1, keepdims=True)
     features = jax.random.normal(jax.random.key(4), (64, 64))
-    decoder = SDFDecoder()
 
     def sdf(params, q, obs, nrm):
         idx = knn(q, obs, 20)
         d, c = neighbour_geometry(q, obs, nrm, idx)
-        return decoder.apply(params, features[idx], d, c)
+        return decode(params, features[idx], d, c)
 
-    queries = jax.random.normal(jax.random.key(5), (32, 3)) * 0.3
-    idx = knn(queries, observers, 20)
-    d, c = neighbour_geometry(queries, observers, normals, idx)
-    params = decoder.init(jax.random.key(0), features[idx], d, c)
-    return decoder, params, sdf, observers, normals, features
+    params = init_decoder(jax.random.key(0), 64, 128)
+    return params, sdf, observers, normals, features
+
+
+def test_decoder_initialisation():
+    """Fixed keys and shapes; weight-normalised kernels applied as stored (unit columns, unit
+    scales); zero biases; the output layer zero when it is a residual on a prior."""
+    params = init_decoder(jax.random.key(0), feature_channels=10, hidden=16)
+    shapes = {name: value.shape for name, value in params.items()}
+    assert shapes == {"first": (GEOMETRY_CHANNELS + 10, 16), "first_scale": (16,), "first_bias": (16,),
+                      "hidden": (16, 16), "hidden_scale": (16,), "hidden_bias": (16,), "pool": (16,),
+                      "pool_bias": (), "head": (16, 16), "head_scale": (16,), "head_bias": (16,), "out": (16,),
+                      "out_bias": ()}
+    weights = decoder_weights(params)
+    np.testing.assert_allclose(np.concatenate([weights.geometry, weights.features]), params["first"], rtol=1e-6)
+    np.testing.assert_allclose(weights.head, params["head"], rtol=1e-6)
+    for name in ("first", "hidden", "head"):
+        np.testing.assert_allclose(np.linalg.norm(params[name], axis=0), 1.0, rtol=1e-5)
+        np.testing.assert_array_equal(params[f"{name}_scale"], 1.0)
+        np.testing.assert_array_equal(params[f"{name}_bias"], 0.0)
+    assert float(jnp.std(params["out"])) > 0.1 and float(jnp.std(params["pool"])) > 0.1
+    residual = init_decoder(jax.random.key(0), feature_channels=10, hidden=16, zero_output=True)
+    np.testing.assert_array_equal(residual["out"], 0.0)
+    np.testing.assert_array_equal(residual["first"], params["first"])
 
 
 def test_decoder_is_rotation_invariant(cloud_decoder):
-    _, params, sdf, observers, normals, _ = cloud_decoder
+    params, sdf, observers, normals, _ = cloud_decoder
     queries = jax.random.normal(jax.random.key(5), (32, 3)) * 0.3
     rotation = jnp.asarray(Rotation.from_rotvec([0.4, 1.1, -0.3]).as_matrix(), jnp.float32)
     np.testing.assert_allclose(
@@ -171,22 +191,22 @@ def test_decoder_is_rotation_invariant(cloud_decoder):
 
 
 def test_decoder_ignores_the_order_of_the_neighbours(cloud_decoder):
-    decoder, params, _, observers, normals, features = cloud_decoder
+    params, _, observers, normals, features = cloud_decoder
     queries = jax.random.normal(jax.random.key(6), (16, 3)) * 0.3
     idx = knn(queries, observers, 20)
     d, c = neighbour_geometry(queries, observers, normals, idx)
     order = jax.random.permutation(jax.random.key(7), 20)
-    values = decoder.apply(params, features[idx], d, c)
-    shuffled = decoder.apply(params, features[idx][:, order], d[:, order], c[:, order])
+    values = decode(params, features[idx], d, c)
+    shuffled = decode(params, features[idx][:, order], d[:, order], c[:, order])
     np.testing.assert_allclose(values, shuffled, rtol=1e-5, atol=1e-6)
     # ... while the features it reads do matter.
-    assert np.abs(np.asarray(decoder.apply(params, -features[idx], d, c) - values)).max() > 1e-3
+    assert np.abs(np.asarray(decode(params, -features[idx], d, c) - values)).max() > 1e-3
 
 
 def test_decoder_gradients_match_finite_differences(cloud_decoder):
     """Away from queries whose neighbour set a small step changes, the SDF is smooth: its
     gradient matches central differences at check_grads' float32 tolerance."""
-    _, params, sdf, observers, normals, _ = cloud_decoder
+    params, sdf, observers, normals, _ = cloud_decoder
     queries = np.asarray(jax.random.normal(jax.random.key(8), (400, 3)) * 0.3)
     distance = np.sort(np.linalg.norm(queries[:, None] - np.asarray(observers)[None], axis=-1), axis=1)
     stable = queries[distance[:, 20] - distance[:, 19] > 0.01][:24]
@@ -195,29 +215,80 @@ def test_decoder_gradients_match_finite_differences(cloud_decoder):
                 modes=["rev", "fwd"])
 
 
-def test_projected_decoder_and_its_partials_equal_the_flax_decoder(cloud_decoder):
-    """The decoder as the step runs it (weight normalisation applied once, the first layer's
-    feature rows applied per observer, the query partials written out) against `SDFDecoder`
-    as one flax call and reverse-mode autodiff of it, with every parameter perturbed so that
-    the weight-norm scales, biases and the zero-free output layer all matter."""
-    decoder, params, _, observers, normals, features = cloud_decoder
+def numpy_decoder(params: dict, features, distance, cosine):
+    """An independent float64 forward of the decoder: (P,k,C) features, (P,k) distances and
+    cosines -> (P,). Fourier features, weight norm, Softplus(beta=100, threshold=20), softmax
+    pooling over the k neighbours, the head."""
+    p = {name: np.asarray(value, np.float64) for name, value in params.items()}
+    x = np.stack([cosine, distance], axis=-1).astype(np.float64)
+    encoded = [x]
+    for frequency in (1.0, 2.0, 4.0, 8.0):
+        encoded += [np.sin(frequency * x), np.cos(frequency * x)]
+    x = np.concatenate(encoded + [np.asarray(features, np.float64)], axis=-1)
+
+    def normalised(name):
+        kernel = p[name]
+        return p[f"{name}_scale"] * kernel / np.sqrt(np.sum(kernel**2, axis=0) + 1e-12)
+
+    def softplus(y):
+        return np.where(100.0 * y > 20.0, y, np.log1p(np.exp(np.minimum(100.0 * y, 20.0))) / 100.0)
+
+    x = softplus(x @ normalised("first") + p["first_bias"])
+    x = softplus(x @ normalised("hidden") + p["hidden_bias"])
+    logits = x @ p["pool"] + p["pool_bias"]
+    pooling = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    pooling /= pooling.sum(axis=-1, keepdims=True)
+    pooled = np.einsum("pk,pkc->pc", pooling, x)
+    return softplus(pooled @ normalised("head") + p["head_bias"]) @ p["out"] + p["out_bias"]
+
+
+def test_decoder_equals_a_float64_numpy_forward(cloud_decoder):
+    """The decoder (weights normalised once, the first layer's feature rows applied per
+    observer) against an independent float64 forward, with every parameter perturbed so that
+    the weight-norm scales, biases and the output layer all matter."""
+    params, _, observers, normals, features = cloud_decoder
     params = perturbed(params, 11, 0.05)
     queries = jax.random.normal(jax.random.key(12), (48, 3)) * 0.3
     idx = knn(queries, observers, 20)
     d, c = neighbour_geometry(queries, observers, normals, idx)
-    weights = decoder_weights(params["params"])
-    reference = decoder.apply(params, features[idx], d, c)
+    reference = numpy_decoder(params, features[idx], d, c)
+    assert np.std(reference) > 1e-2
+    np.testing.assert_allclose(decode(params, features[idx], d, c), reference, rtol=1e-4, atol=1e-5)
+    weights = decoder_weights(params)
     projected = project_features(weights, features)[idx]
-    assert float(jnp.std(reference)) > 1e-2
-    np.testing.assert_allclose(decode_projected(weights, projected, d, c), reference, rtol=1e-5, atol=1e-6)
-    sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected, d, c)
-    expected_d, expected_c = jax.grad(lambda d, c: jnp.sum(decoder.apply(params, features[idx], d, c)),
-                                      argnums=(0, 1))(d, c)
-    np.testing.assert_allclose(sdf, reference, rtol=1e-5, atol=1e-6)
-    for got, expected in ((d_distance, expected_d), (d_cosine, expected_c)):
-        scale = float(jnp.abs(expected).max())
-        assert scale > 1e-2
-        np.testing.assert_allclose(got, expected, atol=2e-5 * scale)
+    np.testing.assert_allclose(decode_projected(weights, projected, d, c), reference, rtol=1e-4, atol=1e-5)
+
+
+def test_decoder_partials_match_central_differences_in_float64(cloud_decoder):
+    """`decode_projected_with_partials`' written-out partials in each neighbour's distance and
+    cosine against central differences of the float64 numpy forward (each query's SDF reads
+    its own row only, so one step moves neighbour j of every query at once)."""
+    params, _, observers, normals, features = cloud_decoder
+    params = perturbed(params, 13, 0.05)
+    queries = jax.random.normal(jax.random.key(14), (16, 3)) * 0.3
+    idx = knn(queries, observers, 20)
+    d, c = (np.asarray(a, np.float64) for a in neighbour_geometry(queries, observers, normals, idx))
+    neighbour_features = np.asarray(features, np.float64)[np.asarray(idx)]
+    with jax.enable_x64(True):
+        params64 = {name: jnp.asarray(value, jnp.float64) for name, value in params.items()}
+        weights = decoder_weights(params64)
+        projected = jnp.asarray(neighbour_features) @ weights.features
+        sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected, jnp.asarray(d), jnp.asarray(c))
+        sdf, d_distance, d_cosine = (np.asarray(a) for a in (sdf, d_distance, d_cosine))
+    np.testing.assert_allclose(sdf, numpy_decoder(params, neighbour_features, d, c), rtol=1e-10, atol=1e-12)
+    step = 1e-6
+    for got, moved in ((d_distance, "distance"), (d_cosine, "cosine")):
+        expected = np.zeros_like(got)
+        for j in range(d.shape[1]):
+            shift = np.zeros_like(d)
+            shift[:, j] = step
+            if moved == "distance":
+                plus, minus = (numpy_decoder(params, neighbour_features, d + s, c) for s in (shift, -shift))
+            else:
+                plus, minus = (numpy_decoder(params, neighbour_features, d, c + s) for s in (shift, -shift))
+            expected[:, j] = (plus - minus) / (2.0 * step)
+        assert np.abs(expected).max() > 1e-2, moved
+        np.testing.assert_allclose(got, expected, atol=1e-6 * np.abs(expected).max(), err_msg=moved)
 
 
 def test_softplus_and_slope_equal_softplus_and_its_derivative():

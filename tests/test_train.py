@@ -15,7 +15,7 @@ from autoavatar_jax import train as train_module
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, get_config
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import PointCounts, device_cache_from_arrays, sample_window, with_rollout
-from autoavatar_jax.model.autoavatar import AutoAvatar, encode_heights, frame_sdf, posed_frame
+from autoavatar_jax.model.autoavatar import AutoAvatar, encode_heights, posed_frame
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.losses import LossWeights
 from autoavatar_jax.runs import Checkpoints, RunDir, load_run
@@ -100,9 +100,9 @@ def test_presets_and_bad_configs():
     assert paper.train.stage1_steps == 90000 and paper.train.stage2_steps == 7500 and paper.train.total_steps == 97500
     assert paper.train.stage1_points == (10000, 10000, 2000) and paper.train.stage2_points == (1000, 1000, 500)
     assert (paper.train.learning_rate, paper.train.finetune_learning_rate, paper.train.rollout) == (1e-4, 1e-5, 2)
-    assert not paper.model.body_prior
+    assert paper.model.additions is None
     quick = get_config()
-    assert quick.preset == "quick" and quick.model.body_prior
+    assert quick.preset == "quick" and quick.model.additions.body_prior
     assert (quick.model.neighbours, quick.model.decoder_hidden) == (8, 64)
     assert (TINY.model.method, TINY.model.uv_resolution, TINY.train.total_steps) == ("ours", 16, 5)
 
@@ -390,13 +390,12 @@ def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, 
         histories = rollout_histories(Avatar(params, context, model), window, 3)
         detached, _ = window_loss(params, context, window, model, config.train, 3)
         scanned, _ = window_loss(params, context, window, model, scanned_config, 3)
-        net = AutoAvatar(model)
-        decode = lambda *a: net.apply(params, *a, method=AutoAvatar.decode)  # noqa: E731
+        net, avatar = AutoAvatar(model), Avatar(params, context, model)
 
         def predicted_heights(heights, poses):
-            features = net.apply(params, context, heights, poses, method=AutoAvatar.encode)
+            features = net.apply(params, context, heights, poses, method=AutoAvatar.features)
             frame = posed_frame(context, poses[-1], features)
-            sdf = lambda points: frame_sdf(decode, frame, points, model.neighbours)  # noqa: E731
+            sdf = lambda points: avatar.sdf(frame, points)  # noqa: E731
             return encode_heights(sdf, frame.vertices, frame.normals, model)
 
         # Step 0: ground-truth history, poses 0-3; step 1: step 1's history, poses 1-4.
@@ -467,7 +466,7 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
         TINY, stage1_steps=120, stage2_steps=0, learning_rate=3e-4, stage1_points=(256, 256, 64), loss_weights=weights
     )
     # The shift covers head, hands and feet too, where prior_extremities would hold it.
-    config = with_model(config, prior_extremities=False)
+    config = with_model(config, additions=dataclasses.replace(config.model.additions, prior_extremities=False))
     arrays = {k: np.asarray(v) for k, v in Cache(tiny_cache).arrays("jumping_jacks").items()}
     vertices = np.asarray(data.context.body.v_template)
     shift = 0.025 + 0.01 * np.sin(4.0 * vertices[:, 1])
