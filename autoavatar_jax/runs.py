@@ -111,8 +111,34 @@ def named_leaves(tree) -> dict:
     return {leaf_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
-# How the checkpoints of versions before the decoder's own parameter layout name its leaves.
+# Checkpoints written before the decoder had its own parameter layout name its leaves by flax's
+# automatic names; they restore through this map (the pooling and output layers were (H,1) and
+# (1,) then).
 EARLIER_DECODER = ".decoder.Dense_"
+EARLIER_DECODER_NAMES = {
+    "first": "Dense_0.kernel", "first_bias": "Dense_0.bias", "first_scale": "WeightNorm_0.Dense_0/kernel/scale",
+    "hidden": "Dense_1.kernel", "hidden_bias": "Dense_1.bias", "hidden_scale": "WeightNorm_1.Dense_1/kernel/scale",
+    "pool": "Dense_2.kernel", "pool_bias": "Dense_2.bias",
+    "head": "Dense_3.kernel", "head_bias": "Dense_3.bias", "head_scale": "WeightNorm_2.Dense_3/kernel/scale",
+    "out": "Dense_4.kernel", "out_bias": "Dense_4.bias",
+}
+EARLIER_SHAPES = {"pool": lambda shape: (*shape, 1), "out": lambda shape: (*shape, 1),
+                  "pool_bias": lambda shape: (1,), "out_bias": lambda shape: (1,)}
+
+
+def _saved_as(saved_keys, expected: dict) -> dict:
+    """{key of `expected`: (the key and shape it is saved under)}: the same, or for a checkpoint
+    of the earlier decoder layout (`EARLIER_DECODER_NAMES`) the decoder's leaves renamed."""
+    earlier = any(EARLIER_DECODER in key for key in saved_keys)
+    names = {}
+    for key, value in expected.items():
+        prefix, _, leaf = key.rpartition(".decoder.")
+        if earlier and prefix and leaf in EARLIER_DECODER_NAMES:
+            names[key] = (f"{prefix}.decoder.{EARLIER_DECODER_NAMES[leaf]}",
+                          EARLIER_SHAPES.get(leaf, tuple)(tuple(value.shape)))
+        else:
+            names[key] = (key, tuple(value.shape))
+    return names
 
 
 class ConfigurationMismatch(ValueError):
@@ -122,7 +148,9 @@ class ConfigurationMismatch(ValueError):
 class Checkpoints:
     """Orbax checkpoints of a TrainState under RUN/checkpoints, leaves keyed by name (atomic:
     orbax finalises a step by renaming its temporary directory). A checkpoint whose keys or
-    shapes differ from the state restored into is refused, naming the key."""
+    shapes differ from the state restored into is refused, naming the key; one written before
+    the decoder had its own parameter layout restores with its decoder leaves renamed
+    (`EARLIER_DECODER_NAMES`)."""
 
     def __init__(self, run_dir: Path, keep: int = 2):
         self.directory = (Path(run_dir) / CHECKPOINTS).absolute()
@@ -150,10 +178,6 @@ class Checkpoints:
         saved = self.manager.item_metadata(step)
         where = f"{self.directory / str(step)}"
         missing, unexpected = sorted(set(expected) - set(saved)), sorted(set(saved) - set(expected))
-        if any(EARLIER_DECODER in key for key in unexpected):
-            raise ConfigurationMismatch(f"{where} was written by an earlier version of autoavatar_jax, whose decoder "
-                                        "parameters were laid out by flax's automatic names (Dense_0, WeightNorm_0, "
-                                        "...); this version cannot read them: retrain the run")
         if missing or unexpected:
             raise ConfigurationMismatch(f"{where} does not match the configuration's model: "
                                         + "; ".join([f"key {k} missing" for k in missing[:3]]
@@ -173,8 +197,11 @@ class Checkpoints:
         skipped = []
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
-                self._check(step, expected)
-                restored = self.manager.restore(step, args=ocp.args.StandardRestore(expected))
+                names = _saved_as(self.manager.item_metadata(step), expected)
+                saved = {names[k][0]: v if names[k][1] == tuple(v.shape) else jax.ShapeDtypeStruct(names[k][1], v.dtype)
+                         for k, v in expected.items()}
+                self._check(step, saved)
+                restored = self.manager.restore(step, args=ocp.args.StandardRestore(saved))
             except ConfigurationMismatch:
                 raise
             except Exception as error:  # orbax and tensorstore raise many kinds for damaged files
@@ -187,7 +214,8 @@ class Checkpoints:
                 for damaged in skipped:
                     self.manager.delete(damaged)
             # `expected` is in the flattening order of `like`.
-            return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), [restored[k] for k in expected])
+            return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like),
+                                                [restored[names[k][0]].reshape(v.shape) for k, v in expected.items()])
         raise ValueError(f"no checkpoint in {self.directory} restores"
                          + (f" (steps {', '.join(map(str, skipped))} are damaged)" if skipped else "")
                          + "; delete the folder to train the run from the start")

@@ -16,7 +16,7 @@ from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.decoder import decode, init_decoder, neighbour_geometry
 from autoavatar_jax.model.frame import frame_neighbours, frame_sdf, freeze_extremities, posed_frame
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
-from autoavatar_jax.runs import Checkpoints, TrainState
+from autoavatar_jax.runs import EARLIER_DECODER_NAMES, Checkpoints, TrainState
 
 from helpers import perturbed
 
@@ -406,17 +406,31 @@ def test_a_run_record_written_before_the_additions_nested_loads():
         derivative_scale=30.0)
 
 
-def test_a_checkpoint_of_the_earlier_decoder_layout_is_refused_as_such(tmp_path):
-    """Checkpoints whose decoder leaves carry flax's automatic names are refused with a message
-    that says the run must be retrained."""
+def test_a_checkpoint_of_the_earlier_decoder_layout_restores_renamed(tmp_path):
+    """A checkpoint whose decoder leaves carry flax's automatic names (written before the
+    decoder had its own layout) restores into today's layout, in the parameters and in the
+    optimiser's moments alike."""
     def state(decoder):
-        return TrainState(params={"params": {"decoder": decoder}}, opt_state=(), step=jnp.ones((), jnp.int32),
+        tree = {"params": {"decoder": decoder}}
+        return TrainState(params=tree, opt_state=({"mu": tree},), step=jnp.ones((), jnp.int32),
                           key=jnp.zeros((2,), jnp.uint32), nonfinite=jnp.zeros((), jnp.int32))
 
+    like = init_decoder(jax.random.key(0), feature_channels=2, hidden=3)
+    values = {name: jnp.arange(value.size, dtype=jnp.float32).reshape(value.shape) + 0.5
+              for name, value in like.items()}
+    earlier = {}
+    for name, value in values.items():
+        layer, leaf = EARLIER_DECODER_NAMES[name].split(".", 1)
+        earlier.setdefault(layer, {})[leaf] = value.reshape(value.shape + (1,)) if name in ("pool", "out") else \
+            value.reshape((1,)) if name.endswith(("pool_bias", "out_bias")) else value
+    assert set(earlier) == {"Dense_0", "Dense_1", "Dense_2", "Dense_3", "Dense_4", "WeightNorm_0", "WeightNorm_1",
+                            "WeightNorm_2"}
     with Checkpoints(tmp_path) as checkpoints:
-        checkpoints.save(state({"Dense_0": {"kernel": jnp.ones((3, 2))}}))
-        with pytest.raises(ValueError, match="earlier version of autoavatar_jax.*retrain the run"):
-            checkpoints.restore(state({"first": jnp.ones((3, 2))}))
+        checkpoints.save(state(earlier))
+        restored = checkpoints.restore(state(jax.tree_util.tree_map(jnp.zeros_like, like)))
+    for tree in (restored.params, restored.opt_state[0]["mu"]):
+        for name, value in values.items():
+            np.testing.assert_array_equal(tree["params"]["decoder"][name], value, err_msg=name)
 
 
 def test_departures_from_the_original_name_fields_of_the_paper_preset():
