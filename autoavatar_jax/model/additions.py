@@ -193,15 +193,15 @@ def body_distance(distance, cosine, width: float, growth: float, offsets=0.0):
     return jnp.sum(prior_weights(distance, width, growth) * (distance * cosine - offsets), axis=-1)
 
 
-def finish_sdf(config: ModelConfig, decoded, distance, cosine, neighbour_features):
+def finish_sdf(config: ModelConfig, decoded, distance, cosine, observer_features, indices):
     """The model's SDF (P,) from the decoder's output decoded (P,), the (P,k) neighbour
-    distances and cosines and the neighbours' features (P,k,C'): with the body prior, decoded
-    on the prior's `body_distance`, offset by the neighbours' heights (channel C); with
-    prior_extremities decoded faded by the neighbours' weights of what is learned (channel
-    C+1), blended as the prior blends its planes."""
+    distances and cosines, the frame's observer features (M,C') and the neighbours' indices
+    (P,k) into them: with the body prior, decoded on the prior's `body_distance`, offset by the
+    neighbours' heights (channel C); with prior_extremities decoded faded by the neighbours'
+    weights of what is learned (channel C+1), blended as the prior blends its planes."""
     if not _on(config, "body_prior"):
         return decoded
-    additions, prior_features = config.additions, neighbour_features[..., config.feature_channels:]
+    additions, prior_features = config.additions, observer_features[:, config.feature_channels:][indices]
     weights = prior_weights(distance, additions.prior_width, additions.prior_width_growth)
     prior = jnp.sum(weights * (distance * cosine - prior_features[..., 0]), axis=-1)
     if additions.prior_extremities:
@@ -210,12 +210,12 @@ def finish_sdf(config: ModelConfig, decoded, distance, cosine, neighbour_feature
 
 
 def finish_sdf_and_partials(config: ModelConfig, decoded, d_distance, d_cosine, distance, cosine,
-                            neighbour_features):
+                            observer_features, indices):
     """`finish_sdf` and its partials in the (P,k) distances and cosines, from the decoder's
     output decoded (P,) and its partials d_distance, d_cosine (P,k): (sdf (P,), (P,k), (P,k))."""
     if not _on(config, "body_prior"):
         return decoded, d_distance, d_cosine
-    combined = functools.partial(finish_sdf, config, neighbour_features=neighbour_features)
+    combined = functools.partial(finish_sdf, config, observer_features=observer_features, indices=indices)
     sdf, pullback = jax.vjp(combined, decoded, distance, cosine)
     d_decoded, prior_distance, prior_cosine = pullback(jnp.ones_like(sdf))
     return sdf, d_decoded[:, None] * d_distance + prior_distance, d_decoded[:, None] * d_cosine + prior_cosine

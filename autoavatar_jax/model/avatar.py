@@ -76,7 +76,7 @@ class Avatar:
         sdf = decode_projected(weights, project_features(weights, frame.features)[indices], distance, cosine)
         if self.config.additions is None:
             return sdf
-        return A.finish_sdf(self.config, sdf, distance, cosine, frame.features[indices])
+        return A.finish_sdf(self.config, sdf, distance, cosine, frame.features, indices)
 
     def sdf_and_gradient(self, frame: Frame, points):
         """The SDF (P,) of a frame at world points (P,3) and its spatial gradient (P,3), what
@@ -89,7 +89,7 @@ class Avatar:
         sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected, distance, cosine)
         if self.config.additions is not None:
             sdf, d_distance, d_cosine = A.finish_sdf_and_partials(self.config, sdf, d_distance, d_cosine, distance,
-                                                                  cosine, frame.features[indices])
+                                                                  cosine, frame.features, indices)
         (gradient,) = geometry_pullback((d_distance, d_cosine))
         return sdf, gradient
 

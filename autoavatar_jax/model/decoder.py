@@ -48,11 +48,12 @@ def knn(queries, observers, k: int):
     indices (P,k) int32, nearest first. Evaluated in equal chunks of at most KNN_CHUNK queries
     so that the (chunk, M) distance matrix, not (P, M), bounds the memory.
 
-    A full `top_k` over all M observers costs ten times the distance matrix on XLA:CPU, so the
-    observers are cut into about sqrt(M k) blocks and the k nearest are taken from the k blocks
-    with the nearest block minima. This is exact: the k-th smallest block minimum tau is the
-    distance of an observer, so at least k observers of those blocks lie within tau, and every
-    observer of any other block lies at tau or beyond, its block's minimum being at least tau.
+    A full `top_k` over all M observers costs many times the distance matrix on XLA:CPU
+    (docs/experiments.md), so the observers are cut into about sqrt(M k) blocks and the k
+    nearest are taken from the k blocks with the nearest block minima. This is exact: the k-th
+    smallest block minimum tau is the distance of an observer, so at least k observers of
+    those blocks lie within tau, and every observer of any other block lies at tau or beyond,
+    its block's minimum being at least tau.
     """
     p, m = queries.shape[0], observers.shape[0]
     if m < k:
