@@ -1,7 +1,8 @@
-"""The one configuration tree: `get_config(preset, **overrides)` -> a frozen `ExperimentConfig`.
+"""The one configuration tree: `get_config(preset, settings, **overrides)` -> a frozen `ExperimentConfig`.
 
     ExperimentConfig
-      preset       'quick' (a 2-core CPU, minutes per method) or 'paper' (the paper's sizes)
+      preset       'paper' (the paper's sizes), 'quick' (a 2-core CPU, minutes per method) or
+                   'smoke' (every stage of the experiment in minutes, a first run)
       data         DataConfig: preprocessing and the synthetic subject's length
       model        ModelConfig (`model.autoavatar`): the method, its sizes, the height range
       train        TrainConfig: steps, rates, point counts, logging
@@ -9,14 +10,17 @@
 
 The dataclass defaults are the paper's settings (Sec. 3.4 and 4.1 of the paper, and
 `docs/architecture.md` for what the paper leaves out); `PRESETS` holds the only other values,
-the quick preset's, as overrides. Every command line builds its configuration here and
-records it whole next to its outputs (`ExperimentConfig.to_json`, `config_from_json`).
-"""
+as overrides. Every command line builds its configuration here (`add_config_arguments`:
+--preset and --set section.field=value, read by `parse_overrides`) and records it whole next to
+its outputs (`ExperimentConfig.to_json`, `config_from_json`); `stale` compares such records."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
+import types
+import typing
 from typing import Any
 
 from autoavatar_jax.model.autoavatar import METHODS, ModelConfig
@@ -175,27 +179,10 @@ class ExperimentConfig:
 
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
-    # Sized for a 2-core CPU: minutes per method. The body prior (an addition to the paper)
-    # makes such short runs start from the body and the last surface; head, hands and feet
-    # stay at it, since what a short run learns there is finer than the 128^3 evaluation mesh.
-    # From that start the millimetres left are what the loss must see: the surface term is
-    # weighted up (x50). The normal term keeps its weight (at 0.1 the surface term was bought
-    # down by flattening the SDF at the scan: ||grad f|| 0.88 there), and the perturbations
-    # are 1 cm, not 10, which puts the Eikonal term's points where the surface is (training
-    # split, docs/architecture.md). Stage 1 is 750 steps: a stage-1 step costs a third to an
-    # eighth of a stage-2 step, and from 250 steps to 750 Pose+dPose went from 3-4 % to 11-12 %
-    # below Pose at steps 1, 2 and 4 in extrapolation and Pose from within 3 % of the
-    # untrained body either way to below it at every step (the default run,
-    # docs/architecture.md). Stage 2 is 100 steps at 3e-5, long enough to move, on rollouts
-    # of 4 steps: trained on 2-step rollouts, the model's own errors compound (its surface
-    # shrank 0.25 mm a step) and it fell behind its untrained start by step 4 (tuned on the
-    # training split).
-    # The pose derivatives are read as per-second rates (x60 at 60 fps): at their own scale,
-    # ~1e-3 a frame, 350 steps left Pose+dPose 0.3-3 % behind Pose; as rates it is 4-6 %
-    # below Pose at steps 1, 2 and 4 (training split), while a 10x learning rate made every
-    # step worse. Ours's held surface goes stale over a rollout; a learned retention of it
-    # took Ours from 1.54 / 3.03 / 4.72 mm to 1.50 / 2.78 / 3.97 at steps 1 / 4 / 30 (training
-    # split), where 8-step rollouts instead cost 12 % at step 1 for 1 % at step 30.
+    # Sized for a 2-core CPU, minutes per method: the body prior (an addition to the paper)
+    # lets such short runs start from the body and the last surface, and the loss weights, the
+    # 1 cm perturbations, the step counts and the 4-step rollouts are what the training split
+    # preferred at that length (docs/experiments.md).
     "quick": {
         "data": dict(points=4096, frames=180),
         "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, body_prior=True, derivative_scale=60.0,
@@ -209,6 +196,28 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
+def _merged(base: dict, changes: dict) -> dict:
+    """base with changes applied, nested dicts merged key by key (neither is modified)."""
+    merged = dict(base)
+    for key, value in changes.items():
+        old = merged.get(key)
+        if dataclasses.is_dataclass(old) and isinstance(value, dict):
+            old = dataclasses.asdict(old)
+        merged[key] = _merged(old, value) if isinstance(old, dict) and isinstance(value, dict) else value
+    return merged
+
+
+# A first run of every stage in minutes: the quick preset with every size cut down, its
+# training settings otherwise kept, so that it exercises the quick preset's code paths.
+PRESETS["smoke"] = _merged(PRESETS["quick"], {
+    "data": dict(points=1024, frames=32),
+    "model": dict(uv_resolution=32),
+    "train": dict(stage1_steps=40, stage2_steps=8, stage1_points=(256, 256, 64), stage2_points=(128, 128, 64),
+                  checkpoint_every=8, log_every=8),
+    "evaluation": dict(mesh_resolution=32, steps=(1, 2, 4), every=8),
+})
+
+
 def _field_sections() -> dict[str, list[str]]:
     owners: dict[str, list[str]] = {}
     for section, cls in SECTIONS.items():
@@ -217,22 +226,61 @@ def _field_sections() -> dict[str, list[str]]:
     return owners
 
 
-def get_config(preset: str = "quick", **overrides) -> ExperimentConfig:
-    """The named preset with overrides, given per section (model=dict(method="pose")) or by a
-    field name that only one section has (method="pose", stage1_steps=20); None values are
-    ignored. Raises a ValueError naming an unknown preset, section or field."""
+def _field_type(cls, name: str) -> tuple[Any, bool]:
+    """The declared type of a dataclass field without None, and whether None is allowed."""
+    declared = typing.get_type_hints(cls)[name]
+    if typing.get_origin(declared) in (typing.Union, types.UnionType):
+        members = [t for t in typing.get_args(declared) if t is not type(None)]
+        return (members[0] if len(members) == 1 else declared), len(members) < len(typing.get_args(declared))
+    return declared, False
+
+
+def _section_class(cls, name: str):
+    """The dataclass a field of cls holds (nested section), or None for a plain value."""
+    kind, _ = _field_type(cls, name)
+    return kind if dataclasses.is_dataclass(kind) else None
+
+
+def _build(cls, fields: dict, where: str):
+    """cls from a dict of its fields, nested sections from dicts too: a dict given for a
+    section whose default is None starts from that section's own defaults. A ValueError
+    names an unknown field by its dotted path."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(fields) - set(known)
+    if unknown:
+        raise ValueError(f"{where} has no field {', '.join(sorted(unknown))}")
+    values = {}
+    for name, value in fields.items():
+        nested = _section_class(cls, name)
+        if nested is not None and isinstance(value, dict):
+            default = known[name].default
+            start = dataclasses.asdict(default) if dataclasses.is_dataclass(default) else {}
+            value = _build(nested, _merged(start, value), f"{where}.{name}")
+        values[name] = value
+    return cls(**values)
+
+
+def get_config(preset: str = "quick", settings: dict | None = None, **overrides) -> ExperimentConfig:
+    """The named preset with overrides. `settings` is a nested dict of sections and fields as
+    `parse_overrides` makes (values as given: None sets None); keyword overrides are given per
+    section (model=dict(method="pose")) or by a field name that only one section has
+    (method="pose", stage1_steps=20), and their None values are ignored (a flag not given).
+    Nested sections merge field by field (train=dict(loss_weights=dict(surface=50))). Raises a
+    ValueError naming an unknown preset, section or field."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
     values = {section: dict(PRESETS[preset].get(section, {})) for section in SECTIONS}
+    unknown = set(settings or {}) - set(SECTIONS)
+    if unknown:
+        raise ValueError(f"no configuration section {', '.join(sorted(unknown))}; sections: {', '.join(SECTIONS)}")
+    values = _merged(values, settings or {})
     owners = _field_sections()
     for name, value in overrides.items():
         if value is None:
             continue
         if name in SECTIONS:
-            unknown = set(value) - {f.name for f in dataclasses.fields(SECTIONS[name])}
-            if unknown:
-                raise ValueError(f"{name} has no field {', '.join(sorted(unknown))}")
-            values[name].update({k: v for k, v in value.items() if v is not None})
+            given = {k: v for k, v in value.items() if v is not None}
+            values[name] = _merged(values[name], given)
         elif len(owners.get(name, [])) == 1:
             values[owners[name][0]][name] = value
         elif name in owners:
@@ -240,54 +288,165 @@ def get_config(preset: str = "quick", **overrides) -> ExperimentConfig:
                              f"pass it as {owners[name][0]}=dict({name}=...)")
         else:
             raise ValueError(f"no configuration field {name!r}; sections: {', '.join(SECTIONS)}")
-    sections = {section: SECTIONS[section](**fields) for section, fields in values.items()}
+    sections = {section: _build(SECTIONS[section], fields, section) for section, fields in values.items()}
     if sections["model"].method not in METHODS:
         raise ValueError(f"unknown method {sections['model'].method!r}; valid methods: {', '.join(METHODS)}")
     return ExperimentConfig(preset=preset, **sections)
 
 
+def _parse_value(text: str, kind, optional: bool, path: str):
+    """One --set value read as its field's type."""
+    if optional and text.strip().lower() == "none":
+        return None
+    try:
+        if kind is bool:
+            words = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+            return words[text.strip().lower()]
+        if kind in (int, float, str):
+            return kind(text)
+        if kind is tuple or typing.get_origin(kind) is tuple:
+            return tuple(int(item) if item.strip().lstrip("-").isdigit() else float(item)
+                         for item in text.split(","))
+    except (KeyError, ValueError):
+        pass
+    else:
+        raise ValueError(f"{path} has a type ({kind}) that --set cannot parse")
+    expected = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        kind, "comma-separated numbers, e.g. 1,2,4")
+    raise ValueError(f"{path} takes {expected}{' or none' if optional else ''}, got {text!r}")
+
+
+def parse_overrides(assignments) -> dict:
+    """Overrides written section.field=value (model.uv_resolution=128,
+    train.loss_weights.surface=50, train.stage1_points=1024,1024,256, model.additions=none)
+    -> the nested dict `get_config(preset, settings)` takes, each value read as its field's
+    type. A ValueError names an unknown section or field, or a value of the wrong type."""
+    settings: dict = {}
+    for assignment in assignments:
+        path, equals, text = assignment.partition("=")
+        names = path.strip().split(".")
+        if not equals or len(names) < 2 or not all(names):
+            raise ValueError(f"an override is written section.field=value (e.g. model.uv_resolution=128), "
+                             f"got {assignment!r}")
+        if names[0] not in SECTIONS:
+            raise ValueError(f"no configuration section {names[0]!r} in {assignment!r}; sections: "
+                             f"{', '.join(SECTIONS)}")
+        cls = SECTIONS[names[0]]
+        for depth, name in enumerate(names[1:], start=1):
+            where = ".".join(names[:depth])
+            fields = [f.name for f in dataclasses.fields(cls)]
+            if name not in fields:
+                raise ValueError(f"{where} has no field {name!r} (in {assignment!r}); its fields: {', '.join(fields)}")
+            nested = _section_class(cls, name)
+            if depth < len(names) - 1:
+                if nested is None:
+                    raise ValueError(f"{where}.{name} is a value, not a section (in {assignment!r})")
+                cls = nested
+        kind, optional = _field_type(cls, names[-1])
+        if dataclasses.is_dataclass(kind):
+            if not (optional and text.strip().lower() == "none"):
+                raise ValueError(f"{path} is a section: set its fields ({path}.FIELD=VALUE)"
+                                 + (" or turn it off with none" if optional else ""))
+            value = None
+        else:
+            value = _parse_value(text, kind, optional, path)
+        override = value
+        for name in reversed(names):
+            override = {name: override}
+        settings = _merged(settings, override)
+    return settings
+
+
+def _field_paths(cls, prefix: str) -> list[str]:
+    """Every field of cls by dotted path, a nested section's fields after the section."""
+    paths = []
+    for field in dataclasses.fields(cls):
+        path = f"{prefix}.{field.name}"
+        nested = _section_class(cls, field.name)
+        if nested is None or _field_type(cls, field.name)[1]:
+            paths.append(path)
+        if nested is not None:
+            paths += _field_paths(nested, path)
+    return paths
+
+
+def _shown(value) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, list | tuple):
+        return ",".join(map(str, value))
+    return str(value)
+
+
+def fields_help() -> str:
+    """Every configuration field with each preset's value, as the commands' --help shows it."""
+    leaves = {name: _flat(get_config(name).to_json()) for name in PRESETS}
+    paths = [path for section, cls in SECTIONS.items() for path in _field_paths(cls, section)]
+    rows = [["field", *PRESETS]] + [[path, *(_shown(leaves[name][path]) if path in leaves[name] else "-"
+                                             for name in PRESETS)] for path in paths]
+    widths = [max(len(row[column]) for row in rows) + 2 for column in range(len(rows[0]))]
+    lines = ["configuration fields (--set SECTION.FIELD=VALUE; tuples comma-separated, none for an",
+             "optional field or section), with each preset's value:", ""]
+    lines += ["  " + "".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows]
+    return "\n".join(lines)
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, default_preset: str = "quick") -> None:
+    """--preset and repeatable --set on a command line; the fields and every preset's values
+    go to its --help (`fields_help`). Read them back with `config_from_arguments`."""
+    parser.add_argument("--preset", choices=list(PRESETS), default=default_preset,
+                        help=f"{' | '.join(PRESETS)} (default {default_preset}): smoke is a first run in "
+                             "minutes, quick a 2-core CPU's, paper the paper's sizes")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="override one configuration field, repeatable (fields listed below)")
+    parser.epilog = fields_help()
+
+
+def config_from_arguments(args: argparse.Namespace, **shortcuts) -> ExperimentConfig:
+    """The configuration `add_config_arguments`'s flags ask for; shortcuts (sections of
+    fields, None for a flag not given) apply after the --set overrides."""
+    return get_config(args.preset, parse_overrides(args.overrides), **shortcuts)
+
+
 def config_from_json(record: dict) -> ExperimentConfig:
     """The ExperimentConfig that `to_json` wrote (lists back to tuples); a ValueError names a
     section or field this version does not know."""
+    def tuples(tree):
+        if isinstance(tree, dict):
+            return {key: tuples(value) for key, value in tree.items()}
+        return tuple(tree) if isinstance(tree, list) else tree
+
     sections = {}
     for section, cls in SECTIONS.items():
         if section not in record:
             raise ValueError(f"the configuration record has no section {section!r}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(record[section]) - known
-        if unknown:
-            raise ValueError(f"the configuration record's {section} has unknown fields {', '.join(sorted(unknown))}")
-        sections[section] = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record[section].items()})
+        try:
+            sections[section] = _build(cls, tuples(record[section]), section)
+        except ValueError as error:
+            raise ValueError(f"the configuration record's {error}") from None
     return ExperimentConfig(preset=record.get("preset", "custom"), **sections)
 
 
 def _flat(tree, prefix: str = "") -> dict:
-    if isinstance(tree, dict):
+    if isinstance(tree, dict) and tree:
         return {k: v for key, value in tree.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
     return {prefix[:-1]: tree}
 
 
-def trained_part(record: dict) -> dict:
-    """A configuration's JSON record (`ExperimentConfig.to_json`) without its evaluation
-    section, which training never reads: a run trained beside one set of evaluation settings
-    resumes, and is scored, beside another."""
-    return {section: fields for section, fields in record.items() if section != "evaluation"}
+# The sections a training run reads: its evaluation settings may change under it.
+TRAINED_SECTIONS = ("data", "model", "train")
 
 
-def _changed_leaves(old: dict, new: dict, ignore: tuple) -> list[str]:
-    return [key for key in sorted(set(old) | set(new))
-            if old.get(key) != new.get(key) and key.rsplit(".", 1)[-1] not in ignore]
+def _under(path: str, prefixes) -> bool:
+    return any(path == prefix or path.startswith(prefix + ".") for prefix in prefixes)
 
 
-def changed_fields(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
-    """The dotted paths of the leaves in which two JSON records (nested dicts) differ, sorted;
-    fields whose last name is in `ignore` may differ."""
-    return _changed_leaves(_flat(old), _flat(new), ignore)
-
-
-def record_differences(old: dict, new: dict, ignore: tuple = ()) -> list[str]:
-    """'field: old there, new now' for every leaf in which two JSON records (nested dicts)
-    differ, named by their dotted path (`changed_fields`)."""
-    old_leaves, new_leaves = _flat(old), _flat(new)
-    return [f"{key}: {old_leaves.get(key)!r} there, {new_leaves.get(key)!r} now"
-            for key in _changed_leaves(old_leaves, new_leaves, ignore)]
+def stale(recorded: dict, wanted: dict, sections, ignore=()) -> list[str]:
+    """Why an artefact made from the inputs `recorded` is not the one `wanted` asks for: 'path:
+    old there, new now' for every leaf of the two JSON records (nested dicts) under one of
+    `sections` (dotted paths such as 'config.data' or 'config.model.h_min') and not under
+    `ignore` in which they differ, sorted by path; [] when the artefact is current. The one
+    staleness rule of every artefact: data root, cache, run, evaluation."""
+    old, new = _flat(recorded), _flat(wanted)
+    return [f"{path}: {old.get(path)!r} there, {new.get(path)!r} now" for path in sorted(set(old) | set(new))
+            if _under(path, sections) and not _under(path, ignore) and old.get(path) != new.get(path)]
