@@ -26,7 +26,7 @@ import optax
 import orbax.checkpoint as ocp
 
 from autoavatar_jax import files
-from autoavatar_jax.configs import ExperimentConfig, TrainConfig, config_from_json, record_differences, trained_part
+from autoavatar_jax.configs import TRAINED_SECTIONS, ExperimentConfig, TrainConfig, config_from_json, stale
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.model.autoavatar import AutoAvatar, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar
@@ -35,7 +35,7 @@ from autoavatar_jax.sharding import is_main_process
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
-# Fields that `RunDir.claim(..., extend=True)` may raise: a run can be trained for longer.
+# Fields that `RunDir.start(..., extend=True)` may raise: a run can be trained for longer.
 EXTENDABLE = ("stage1_steps", "stage2_steps")
 
 
@@ -194,13 +194,14 @@ def run_record(config: ExperimentConfig, cache: Cache) -> dict:
 
 
 def _differences(recorded: dict, record: dict, extend: bool, latest_step: int | None) -> list[str]:
-    """Why `record` may not continue the run recorded as `recorded` ([] when it may). The
-    evaluation settings may differ (`configs.trained_part`)."""
-    differences = record_differences(trained_part(recorded.get("config", {})), trained_part(record["config"]),
-                                     ignore=EXTENDABLE)
+    """Why `record` may not continue the run recorded as `recorded` ([] when it may): the
+    sections training reads (`configs.stale`; the evaluation settings may differ), the body,
+    and step counts that only `extend` may raise."""
+    old_config, new_config = recorded.get("config", {}), record["config"]
+    differences = stale(old_config, new_config, TRAINED_SECTIONS, ignore=[f"train.{f}" for f in EXTENDABLE])
     if recorded.get("body_sha256") != record["body_sha256"]:
         differences.append("body model: the run was trained on another body model")
-    old, new = recorded.get("config", {}).get("train", {}), record["config"]["train"]
+    old, new = old_config.get("train", {}), new_config["train"]
     for field in EXTENDABLE:
         if old.get(field) == new[field]:
             continue
@@ -248,7 +249,7 @@ class RunDir:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{self.config_path}: not a configuration this version can read ({error})") from error
 
-    def claim(self, record: dict, resume: bool, extend: bool = False) -> None:
+    def start(self, record: dict, resume: bool, extend: bool = False) -> None:
         """Makes the directory this run's: refuses another configuration's run (extend lets
         the step counts grow), and a run that exists unless resume; writes config.json. The
         caller holds the directory (`files.owned_directory`)."""

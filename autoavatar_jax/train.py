@@ -1,17 +1,20 @@
 """Training (Sec. 3.3 of the paper): a jitted step whose data never leaves the device, stage 1
 with ground-truth height histories, stage 2 on rollouts that re-encode their own predictions.
 
-python -m autoavatar_jax.train --cache CACHE --out RUN --preset quick|paper
-    --method ours|pose|pose_dpose|pose_tcn [--stage1-steps N] [--stage2-steps M]
-    [--checkpoint-every K] [--resume [--extend]] [--differentiable-rollout] [--tensorboard]
-    [--batch B] [--devices D] [--distributed [--coordinator HOST:PORT --num-processes N --process-id I]]
+python -m autoavatar_jax.train --cache CACHE --out RUN [--preset smoke|quick|paper]
+    [--method ours|pose|pose_dpose|pose_tcn] [--set SECTION.FIELD=VALUE ...]
+    [--resume [--extend]] [--tensorboard] [--devices D]
+    [--distributed [--coordinator HOST:PORT --num-processes N --process-id I]]
+
+Any configuration field is set with --set (train.stage1_steps=2000, model.uv_resolution=128,
+train.loss_weights.surface=50, train.differentiable_rollout=true); --help lists them all.
 
 The run directory's layout is `runs`': the whole configuration, metrics.jsonl (and TensorBoard
 events when tensorboardX is installed), and orbax checkpoints written atomically every
---checkpoint-every steps and at the end. One process at a time owns a run directory.
+train.checkpoint_every steps and at the end. One process at a time owns a run directory.
 --resume continues from the newest checkpoint that restores (skipping a damaged one) with its
 step, optimiser state and random stream, under the configuration the run started with;
---resume --extend with larger --stage1-steps / --stage2-steps trains a run for longer.
+--resume --extend with larger train.stage1_steps / train.stage2_steps trains a run for longer.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from autoavatar_jax import files
-from autoavatar_jax.configs import ExperimentConfig, TrainConfig, get_config
+from autoavatar_jax.configs import ExperimentConfig, TrainConfig, add_config_arguments, config_from_arguments
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import DeviceCache, PointCounts, load_device_cache, sample_window, with_rollout
 from autoavatar_jax.host import keep_freed_host_memory
@@ -185,7 +188,7 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
     """Trains (or resumes) a run of config on a cache (a `Cache` or its directory); returns the
     final state. The process owns run_dir throughout (`files.owned_directory`; another one is
     refused). A resumed run keeps its configuration; extend lets its step counts grow
-    (`RunDir.claim`). `max_steps` stops this call after that many steps (checkpointing where
+    (`RunDir.start`). `max_steps` stops this call after that many steps (checkpointing where
     it stops), for time-sliced training; tensorboard as for `runs.MetricsLog`. The batch is
     split over the first `devices` devices (default: every visible one, `sharding.data_mesh`);
     a batch they do not divide is refused before anything runs."""
@@ -208,7 +211,7 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
 
 def _train_run(run: RunDir, config: ExperimentConfig, data: TrainingData, resume: bool, extend: bool, mesh: Mesh,
                max_steps: int | None, show_progress: bool, tensorboard: bool | None) -> TrainState:
-    run.claim(run_record(config, data.cache), resume, extend)
+    run.start(run_record(config, data.cache), resume, extend)
     train_config = config.train
     with run.checkpoints() as checkpoints:
         if resume and checkpoints.latest_step() is not None:
@@ -256,17 +259,7 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cache", type=Path, required=True, help="a prepared cache (autoavatar_jax.data.prepare)")
     parser.add_argument("--out", type=Path, required=True, help="run directory")
-    parser.add_argument("--preset", default="quick", help="quick | paper")
-    parser.add_argument("--method", default="ours", help=" | ".join(METHODS))
-    parser.add_argument("--stage1-steps", type=int, default=None)
-    parser.add_argument("--stage2-steps", type=int, default=None)
-    parser.add_argument("--uv-resolution", type=int, default=None)
-    parser.add_argument("--learning-rate", type=float, default=None, help="stage 1 Adam rate")
-    parser.add_argument("--finetune-learning-rate", type=float, default=None, help="stage 2 Adam rate")
-    parser.add_argument("--surface-weight", type=float, default=None, help="weight of the mean |f| loss term")
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--batch", type=int, default=None,
-                        help="windows per step (default 1, the paper's), split evenly over the devices")
+    parser.add_argument("--method", default=None, help=f"{' | '.join(METHODS)} (model.method; default ours)")
     parser.add_argument("--devices", type=int, default=None, help="devices to train on (default: every visible one)")
     parser.add_argument("--distributed", action="store_true",
                         help="call jax.distributed.initialize() first: one process per host, every host's devices")
@@ -274,30 +267,20 @@ def main(argv=None) -> int:
                         help="with --distributed: host:port of process 0 (auto-detected on SLURM and Open MPI)")
     parser.add_argument("--num-processes", type=int, default=None, help="with --distributed: processes in all")
     parser.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's index")
-    parser.add_argument("--differentiable-rollout", action="store_true",
-                        help="back-propagate through the height encoding of the rollout")
     parser.add_argument("--tensorboard", action="store_true", default=None,
                         help="write TensorBoard events (default: when tensorboardX is installed)")
-    parser.add_argument("--checkpoint-every", type=int, default=None,
-                        help="steps between checkpoints (quick: 25, about half a minute of stage 2 on a CPU)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--extend", action="store_true",
-                        help="with --resume: train the run for more steps (larger --stage1-steps / --stage2-steps)")
+                        help="with --resume: train the run for more steps (a larger train.stage1_steps or "
+                             "train.stage2_steps)")
     parser.add_argument("--quiet", action="store_true")
+    add_config_arguments(parser)
     args = parser.parse_args(argv)
     keep_freed_host_memory()
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     try:
-        config = get_config(
-            args.preset, method=args.method, uv_resolution=args.uv_resolution,
-            train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps, seed=args.seed, batch=args.batch,
-                       learning_rate=args.learning_rate, finetune_learning_rate=args.finetune_learning_rate,
-                       checkpoint_every=args.checkpoint_every,
-                       loss_weights=None if args.surface_weight is None else dataclasses.replace(
-                           get_config(args.preset).train.loss_weights, surface=args.surface_weight),
-                       differentiable_rollout=args.differentiable_rollout or None),
-        )
+        config = config_from_arguments(args, model=dict(method=args.method))
         state = train(args.cache, args.out, config, resume=args.resume, show_progress=not args.quiet,
                       tensorboard=args.tensorboard, devices=args.devices, extend=args.extend)
     except (ValueError, OSError) as error:

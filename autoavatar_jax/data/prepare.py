@@ -1,7 +1,9 @@
 """The one-off preprocessing cache: fitted poses, simplified scans, ground-truth heights, points.
 
 python -m autoavatar_jax.data.prepare --data-root DIR --subject ID --out CACHE
-    [--preset quick|paper] [--points N] [--split-like 50002] [--force] [--quiet]
+    [--preset smoke|quick|paper] [--set data.points=N ...] [--split-like 50002] [--force] [--quiet]
+
+It reads the configuration's data section and height range (--help lists every field).
 
 For every frame of every sequence of a subject (`formats.load_sequences`):
 
@@ -44,7 +46,7 @@ from autoavatar_jax import files
 from autoavatar_jax.body.io import bake_betas, load_body_model, save_body_model
 from autoavatar_jax.body.model import BodyModel, pose_body
 from autoavatar_jax.body.uv import load_uv_layout, save_uv_layout
-from autoavatar_jax.configs import PRESETS, ExperimentConfig, get_config
+from autoavatar_jax.configs import ExperimentConfig, add_config_arguments, config_from_arguments, get_config, stale
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.cache import (
     ARRAY_NAMES,
@@ -62,7 +64,7 @@ from autoavatar_jax.data.cache import (
 
 
 @dataclasses.dataclass(frozen=True)
-class ScanSettings:
+class PreprocessSettings:
     """What one frame's preprocessing reads: the configuration's data section
     (`configs.DataConfig`) and the model's height range, searched along vertex normals."""
 
@@ -74,7 +76,7 @@ class ScanSettings:
     points: int
 
     @classmethod
-    def of(cls, config: ExperimentConfig) -> ScanSettings:
+    def of(cls, config: ExperimentConfig) -> PreprocessSettings:
         data = config.data
         return cls(config.model.h_min, config.model.h_max, data.crop_margin_m, data.outlier_distance_m,
                    data.decimation_vertices, data.points)
@@ -163,7 +165,7 @@ def _orient_outward(vertices, faces, body_normals, nearest_body) -> np.ndarray:
 
 
 def simplify_scan(
-    vertices, faces, body_vertices, body_normals, settings: ScanSettings
+    vertices, faces, body_vertices, body_normals, settings: PreprocessSettings
 ) -> tuple[np.ndarray, np.ndarray]:
     """The evaluation scan: crop, decimate, drop fragments, orient outward.
 
@@ -245,7 +247,7 @@ def surface_points(vertices, faces, count: int, seed: int) -> tuple[np.ndarray, 
 
 
 def prepare_frame(
-    scan_vertices, scan_faces, body_vertices, body_normals, settings: ScanSettings, seed: int
+    scan_vertices, scan_faces, body_vertices, body_normals, settings: PreprocessSettings, seed: int
 ) -> dict[str, np.ndarray]:
     """Everything the cache keeps for one frame.
 
@@ -303,7 +305,7 @@ def _write_json(path, record) -> None:
     files.write_json(path, record, indent=1)
 
 
-def _identity(subject, data_root, settings: ScanSettings, body: SubjectBody) -> dict:
+def _identity(subject, data_root, settings: PreprocessSettings, body: SubjectBody) -> dict:
     return {
         "subject": subject,
         "data_root": data_root,
@@ -312,18 +314,8 @@ def _identity(subject, data_root, settings: ScanSettings, body: SubjectBody) -> 
     }
 
 
-def _difference(recorded: dict, identity: dict) -> str | None:
-    """The first setting in which a cache's record differs from this run, as 'name: old vs
-    new', or None. The body model counts by its content hash, not its path."""
-    pairs = [(key, recorded.get(key), identity[key]) for key in ("subject", "data_root")]
-    old_settings = recorded.get("settings") or {}
-    pairs += [(f"settings.{k}", old_settings.get(k), v) for k, v in identity["settings"].items()]
-    old_body = (recorded.get("body_model") or {}).get("sha256")
-    pairs.append(("body model sha256", old_body, identity["body_model"]["sha256"]))
-    for key, old, new in pairs:
-        if old != new:
-            return f"{key}: the cache has {old!r}, this run wants {new!r}"
-    return None
+# What a cache is made from: the body model counts by its content hash, not its path.
+CACHE_INPUTS = ("subject", "data_root", "settings", "body_model.sha256")
 
 
 def _delete_cache(out: str) -> None:
@@ -352,21 +344,22 @@ def _refuse_foreign(out: str) -> None:
             )
 
 
-def _claim(out: str, identity: dict, force: bool) -> None:
-    """Makes `out` this run's cache: refuses one made for other settings unless force (which
-    deletes it; a cache of these settings is kept and completed either way), refuses a
-    non-empty folder that is not a cache, writes settings.json."""
+def _open_cache(out: str, identity: dict, force: bool) -> None:
+    """Makes `out` this run's cache: one made from other inputs (`configs.stale` over
+    CACHE_INPUTS) is refused unless force, which deletes it; a cache of these inputs is kept
+    and completed either way; a non-empty folder that is not a cache is refused. Writes
+    settings.json."""
     _refuse_foreign(out)
     records = [os.path.join(out, n) for n in (MANIFEST, SETTINGS)]
-    differences = [(path, difference) for path in records if os.path.isfile(path)
-                   if (difference := _difference(files.read_json(path), identity))]
+    differences = [(path, found) for path in records if os.path.isfile(path)
+                   if (found := stale(files.read_json(path), identity, CACHE_INPUTS))]
     if differences and force:
         _delete_cache(out)
     elif differences:
-        path, difference = differences[0]
+        path, found = differences[0]
         raise ValueError(
             f"{out} was prepared with other settings ({os.path.basename(path)}): "
-            f"{difference}; pass --force (force=True) to delete it and start over, or "
+            f"{'; '.join(found)}; pass --force (force=True) to delete it and start over, or "
             "choose another --out"
         )
     os.makedirs(out, exist_ok=True)
@@ -547,7 +540,7 @@ def prepare_cache(
         raise ValueError(f"subject {subject} has no sequences in {data_root}")
     split = formats.paper_split(subject, sequences, split_like)
     body = load_subject_body(data_root, subject)
-    settings = ScanSettings.of(config)
+    settings = PreprocessSettings.of(config)
     identity = _identity(subject, data_root, settings, body)
     # Checked before the lock file is made too, so a folder that is not a cache is left as it was.
     _refuse_foreign(out)
@@ -558,7 +551,7 @@ def prepare_cache(
 
 def _prepare_owned(data_root, subject, out, sequences, split, split_like, body, settings, identity, show_progress,
                    force) -> dict:
-    _claim(out, identity, force)
+    _open_cache(out, identity, force)
     _copy_body(data_root, out, body)
 
     records = {s.name: _sequence_record(s, identity) for s in sequences}
@@ -623,16 +616,15 @@ def main(argv=None) -> int:
     parser.add_argument("--data-root", required=True, help="DFaust + AMASS data root")
     parser.add_argument("--subject", required=True, help="subject id, e.g. 50002")
     parser.add_argument("--out", required=True, help="cache folder to create or complete")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
-    parser.add_argument("--points", type=int, default=None, help="surface points kept per frame (data.points)")
     parser.add_argument("--split-like", default=None, help="use this subject's paper split")
     parser.add_argument("--force", action="store_true", help="delete a mismatched cache first")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_arguments(parser)
     args = parser.parse_args(argv)
     started = time.perf_counter()
     try:
         manifest = prepare_cache(
-            args.data_root, args.subject, args.out, get_config(args.preset, data=dict(points=args.points)),
+            args.data_root, args.subject, args.out, config_from_arguments(args),
             split_like=args.split_like,
             show_progress=not args.quiet, force=args.force,
         )  # fmt: skip

@@ -1,6 +1,9 @@
 """A synthetic DFaust-like subject, written in exactly the files a DFaust user has.
 
 python -m autoavatar_jax.data.synthetic4d --out DIR [--seed S] [--frames N] [--sequences a,b]
+    [--preset smoke|quick|paper] [--set data.frames=none]
+
+The sequences are cut to the configuration's data.frames (--frames), full length when none.
 
 Subject 90001 (male) performs DFaust's 14 motions with oscillator-driven soft tissue
 (`softtissue`: bulges along the surface normal of up to a few centimetres in jumps). Its scans
@@ -45,6 +48,7 @@ from autoavatar_jax.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel,
 from autoavatar_jax.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from autoavatar_jax.body.synthetic import BUILT_IN_SIZES, synthetic_body
 from autoavatar_jax.body.uv import UVLayout, save_obj_uv
+from autoavatar_jax.configs import add_config_arguments, config_from_arguments
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, FPS, UNSEEN_MOTIONS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate
@@ -56,8 +60,10 @@ J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
 
 
 @dataclasses.dataclass(frozen=True)
-class ScanSettings:
-    """How scans depart from the true surface."""
+class CaptureSettings:
+    """How the simulated capture departs from the truth: the scans' vertex count, noise and
+    detached fragments, and the pose fit's joint and root errors (not the preprocessing's
+    `data.prepare.PreprocessSettings`)."""
 
     vertices: int = 12000
     noise_m: float = 0.0003
@@ -159,7 +165,7 @@ def scan_topology(model: BodyModel, vertices: int) -> ScanTopology:
     return ScanTopology(face_index[used], barycentric[used], remap[kept])
 
 
-def _fragments(rng, body: np.ndarray, tree: cKDTree, settings: ScanSettings):
+def _fragments(rng, body: np.ndarray, tree: cKDTree, settings: CaptureSettings):
     """Small detached blobs (vertices, faces) at least fragment_distance_m[0] from the body."""
     vertices, faces = [], []
     offset = 0
@@ -183,7 +189,7 @@ def _smooth_noise(rng, shape, sigma_frames, std):
     return noise * std / max(noise.std(), 1e-12)
 
 
-def fitted_poses(rng, poses, settings: ScanSettings, parents=SMPL_PARENTS) -> np.ndarray:
+def fitted_poses(rng, poses, settings: CaptureSettings, parents=SMPL_PARENTS) -> np.ndarray:
     """MoSh-like fits (T,75): every bone's world orientation is off by a slowly varying error of
     about joint_error_deg, the root by about root_error_m.
 
@@ -216,7 +222,7 @@ def _sequence_stream(seed: int, name: str) -> np.random.Generator:
 
 def generate_sequence(
     out: Path, name: str, model: BodyModel, topology: ScanTopology, seed: int,
-    frames: int | None, settings: ScanSettings, progress=None,
+    frames: int | None, settings: CaptureSettings, progress=None,
 ) -> dict:
     """Writes one DFaust sequence (AMASS file, scans, truth) and returns its statistics."""
     rng = _sequence_stream(seed, name)
@@ -292,7 +298,7 @@ def error_budget(model: BodyModel, truth) -> dict:
 
 def generate_subject(
     out, *, seed: int = 0, frames: int | None = None, sequences=None,
-    body: tuple[BodyModel, UVLayout] | None = None, settings: ScanSettings = ScanSettings(),
+    body: tuple[BodyModel, UVLayout] | None = None, settings: CaptureSettings = CaptureSettings(),
     show_progress: bool = True,
 ) -> dict:
     """Generates (or completes) the synthetic subject under `out`; returns the summary that
@@ -312,7 +318,7 @@ def generate_subject(
         return _generate_owned(out, seed, frames, names, body, settings, show_progress)
 
 
-def _generate_owned(out: Path, seed, frames, names, body, settings: ScanSettings, show_progress: bool) -> dict:
+def _generate_owned(out: Path, seed, frames, names, body, settings: CaptureSettings, show_progress: bool) -> dict:
     started = time.perf_counter()
     model, layout = synthetic_body() if body is None else body
     smpl_dir = out / "SMPL"
@@ -377,15 +383,20 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="data root to write")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--frames", type=int, default=None, help="cap every sequence at N >= 1 frames")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="cap every sequence at N >= 1 frames (data.frames; the preset's by default, "
+                             "full length with --set data.frames=none)")
     parser.add_argument("--sequences", type=str, default=None, help="comma-separated subset of the 14 DFaust motions")
     parser.add_argument("--num-vertices", type=int, default=6890, choices=BUILT_IN_SIZES,
                         help="the built-in body's vertex count")
+    add_config_arguments(parser)
     args = parser.parse_args(argv)
     sequences = args.sequences.split(",") if args.sequences else None
     try:
+        config = config_from_arguments(args, data=dict(frames=args.frames))
         body = synthetic_body(args.num_vertices)
-        summary = generate_subject(args.out, seed=args.seed, frames=args.frames, sequences=sequences, body=body)
+        summary = generate_subject(args.out, seed=args.seed, frames=config.data.frames, sequences=sequences,
+                                   body=body)
     except (ValueError, OSError) as error:
         print(f"error: {files.describe_error(error)}", file=sys.stderr)
         return 2
