@@ -3,16 +3,21 @@
 Stages: 4D data -> preprocessing -> training (one run per method) -> evaluation (the paper's
 rollout protocol on the interpolation and extrapolation sets) -> report. With no --data-root
 the built-in synthetic subject 90001 is generated under --out; with --data-root a real
-DFaust/AMASS tree is read in place. Every stage whose outputs exist is skipped on a re-run;
---resume continues an interrupted training. OUT holds:
+DFaust/AMASS tree is read in place. The configuration is a preset (--preset smoke is a first
+run in minutes) with any field overridden by --set section.field=value (--help lists them).
+Every stage whose outputs exist is skipped on a re-run; --resume continues an interrupted
+training. Each artefact (data, cache, run, evaluation) is made from parts of the
+configuration (`INPUTS`): a re-run whose configuration differs in those parts is refused,
+naming the fields, and --force remakes exactly those artefacts. OUT holds:
 
-    experiment.json            the configuration (a re-run with another one is refused; --force
-                               remakes what the change makes stale)
+    experiment.json            the configuration, and what each artefact was made from
     data/, cache-<preset>/     the synthetic subject (if generated) and the preprocessing cache
     train/<method>/            training runs (python -m autoavatar_jax.train layout)
     eval/<method>.json         per-method scores; eval/<method>-meshes.npz meshes for renders
     eval/body.json, hold.json  the untrained rows' scores (the untrained Pose and Ours with the body prior)
-    results.json, results.md   both sets, both metrics, the paper's numbers labelled beside
+    results.json, results.md   both sets, both metrics, rows keyed by method id (ours, pose_dpose,
+                               pose, pose_tcn, body, hold) with their labels and additions, the
+                               paper's numbers beside
     error_vs_rollout.png       errors against rollout length
     renders/                   predicted vs scan PNGs, a GIF of one extrapolation rollout per method
     timings.json               wall time of every stage
@@ -32,7 +37,13 @@ from tqdm import tqdm
 
 from autoavatar_jax import files
 from autoavatar_jax.body.model import pose_body
-from autoavatar_jax.configs import ExperimentConfig, changed_fields, get_config, record_differences, trained_part
+from autoavatar_jax.configs import (
+    TRAINED_SECTIONS,
+    ExperimentConfig,
+    add_config_arguments,
+    config_from_arguments,
+    stale,
+)
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.prepare import prepare_cache
@@ -55,6 +66,7 @@ from experiments import report
 
 DEFAULT_METHODS = ("ours", "pose_dpose", "pose")
 NUM_STAGES = 5
+RECORD = "experiment.json"
 
 
 def parse_args(argv=None):
@@ -63,35 +75,17 @@ def parse_args(argv=None):
     parser.add_argument("--data-root", type=Path, default=None,
                         help="a DFaust/AMASS tree (default: the built-in synthetic subject)")
     parser.add_argument("--subject", type=str, default=None, help="subject id (default: 90001 or the only one)")
-    parser.add_argument("--preset", choices=("quick", "paper"), default="quick")
     parser.add_argument("--methods", type=str, default=",".join(DEFAULT_METHODS),
                         help=f"comma-separated, from {', '.join(METHODS)}")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/dfaust-<subject>)")
     parser.add_argument("--resume", action="store_true", help="continue interrupted trainings")
     parser.add_argument("--force", action="store_true",
-                        help="use an --out made with another configuration, remaking what the change makes "
-                             "stale (an evaluation setting keeps the trainings)")
-    parser.add_argument("--frames", type=int, default=None,
-                        help="cap synthetic sequences at N frames (data.frames; quick 180, which gives 6 "
-                             "interpolation and 7 extrapolation starts of full 30-step rollouts)")
-    parser.add_argument("--stage1-steps", type=int, default=None, help="override the preset's stage 1 steps")
-    parser.add_argument("--stage2-steps", type=int, default=None, help="override the preset's stage 2 steps")
-    parser.add_argument("--steps", type=str, default=None,
-                        help="reported rollout steps, comma-separated; the last is the horizon (default 1,2,4,8,16,30)")
-    parser.add_argument("--start-every", type=int, default=None, help="frames between rollout starts (default 20)")
-    parser.add_argument("--mesh-resolution", type=int, default=None,
-                        help="marching-cubes cells on the longest axis (quick 128, paper 256)")
-    parser.add_argument("--uv-resolution", type=int, default=None,
-                        help="override the preset's UV map size (a multiple of 16)")
-    parser.add_argument("--points", type=str, default=None,
-                        help="override the preset's stage 1 point counts: surface,perturbed,uniform")
-    parser.add_argument("--rollout-points", type=str, default=None,
-                        help="override the preset's stage 2 point counts per rollout step")
-    parser.add_argument("--batch", type=int, default=None,
-                        help="training windows per step (default 1, the paper's), split over the devices")
+                        help="use an --out made with another configuration, remaking exactly what the change "
+                             "makes stale (an evaluation setting keeps the trainings)")
     parser.add_argument("--devices", type=int, default=None,
                         help="devices to train and evaluate on (default: every visible one)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_config_arguments(parser)
     return parser.parse_args(argv)
 
 
@@ -129,114 +123,112 @@ def _subject(args) -> str:
     return args.subject
 
 
-def experiment_config(args) -> ExperimentConfig:
-    """The configuration the arguments ask for: the preset with the flags' overrides."""
-    steps = None
-    if args.steps is not None:
-        try:
-            steps = tuple(int(s) for s in args.steps.split(","))
-        except ValueError:
-            raise ValueError(f"--steps takes comma-separated rollout steps, e.g. 1,2,4,8; got {args.steps!r}") from None
-    return get_config(
-        args.preset,
-        data=dict(frames=args.frames),
-        model=dict(uv_resolution=args.uv_resolution),
-        train=dict(stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps, batch=args.batch,
-                   stage1_points=_point_counts(args.points, "--points"),
-                   stage2_points=_point_counts(args.rollout_points, "--rollout-points")),
-        evaluation=dict(steps=steps, every=args.start_every, mesh_resolution=args.mesh_resolution),
-    )
-
-
-def _record(args, subject: str, config: ExperimentConfig) -> dict:
-    """What OUT/experiment.json holds: the subject, where its data is, the whole configuration
-    (the methods' runs record their own)."""
-    return {"subject": subject, "data_root": None if args.data_root is None else str(args.data_root.absolute()),
+def _record(subject: str, data_root: Path | None, config: ExperimentConfig) -> dict:
+    """The inputs of an artefact of this experiment: the subject, where its data is, the whole
+    configuration (`INPUTS` says which parts each artefact reads)."""
+    return {"subject": subject, "data_root": None if data_root is None else str(data_root.absolute()),
             "config": config.to_json()}
 
 
-def _point_counts(text: str | None, flag: str) -> tuple[int, int, int] | None:
-    if text is None:
-        return None
-    try:
-        counts = [int(c) for c in text.split(",")]
-    except ValueError:
-        counts = []
-    if len(counts) != 3 or min(counts) < 1:
-        raise ValueError(f"{flag} takes three positive counts, surface,perturbed,uniform; got {text!r}")
-    return tuple(counts)
+# What each kind of artefact in OUT is made from, as paths into its record (`_record`): the
+# one staleness rule (`configs.stale`) compares these, and --force remakes what differs.
+_WHERE = ("subject", "data_root")
+_TRAINED = tuple(f"config.{section}" for section in TRAINED_SECTIONS)
+INPUTS = {
+    "data": (*_WHERE, "config.data.frames"),
+    "cache": (*_WHERE, "config.data", "config.model.h_min", "config.model.h_max"),
+    "train": (*_WHERE, *_TRAINED),
+    "eval": (*_WHERE, *_TRAINED, "config.evaluation"),
+    # An untrained row reads the training section for its seed only.
+    "untrained": (*_WHERE, "config.data", "config.model", "config.train.seed", "config.evaluation"),
+}
 
 
-# The fields of OUT/experiment.json that the synthetic data and the cache are made from: a
-# change elsewhere keeps the data and preprocessing times. The generator and `prepare_cache`
-# check their own records, and remake only what another setting makes stale.
-DATA_FIELDS = ("subject", "data_root", "config.preset", "config.data.", "config.model.h_min", "config.model.h_max")
+def artefacts(subject: str, data_root: Path | None, config: ExperimentConfig, methods) -> dict[str, tuple]:
+    """Every artefact the experiment makes in OUT, by its path there: (kind in `INPUTS`, the
+    record of what it is made from, its timings.json entry)."""
+    made = {}
+    if data_root is None:
+        made["data"] = ("data", _record(subject, None, config), "data")
+    made[f"cache-{config.preset}"] = ("cache", _record(subject, data_root, config), "preprocessing")
+    for kind in UNTRAINED:
+        made[f"eval/{kind}"] = ("untrained", _record(subject, data_root, untrained_config(kind, config)),
+                                f"evaluation {kind}")
+    for method in methods:
+        record = _record(subject, data_root, config.with_method(method))
+        made[f"train/{method}"] = ("train", record, f"training {method}")
+        made[f"eval/{method}"] = ("eval", record, f"evaluation {method}")
+    return made
 
 
-def _trained_record(record: dict) -> dict:
-    return {**record, "config": trained_part(record.get("config", {}))}
+def _paths(out: Path, name: str) -> list[Path]:
+    """The files and folders of one artefact: an evaluation is its scores and kept meshes."""
+    if name.startswith("eval/"):
+        return [out / f"{name}.json", out / f"{name}-meshes.npz"]
+    return [out / name]
 
 
-def stale_outputs(old: dict, new: dict) -> tuple[str, ...]:
-    """The entries of OUT (train, eval, renders) that recording `new` over `old` (experiment.json
-    records) makes stale: the scores and renders when anything differs, the trainings too when
-    a part that training reads differs (`configs.trained_part`)."""
-    if old == new:
-        return ()
-    if _trained_record(old) == _trained_record(new):
-        return ("eval", "renders")
-    return ("train", "eval", "renders")
+def stale_artefacts(out: Path, made: dict) -> dict[str, list[str]]:
+    """The artefacts of OUT that are not what `made` (`artefacts`) asks for, each with what
+    differs (`configs.stale`): each is compared with the record OUT/experiment.json keeps of
+    what it was made from (one made before such records were kept: the experiment's record)."""
+    path = out / RECORD
+    if not path.exists():
+        return {}
+    recorded = files.read_json(path)
+    ledger = recorded.get("artefacts", {})
+    found = {}
+    for name, (kind, wanted, _) in made.items():
+        if any(p.exists() for p in _paths(out, name)):
+            differences = stale(ledger.get(name, recorded), wanted, INPUTS[kind])
+            if differences:
+                found[name] = differences
+    return found
 
 
-def _claim(out: Path, record: dict, force: bool) -> None:
-    """Records the configuration in OUT/experiment.json; refuses another one unless force,
-    which deletes what the changed fields make stale (`stale_outputs`) and keeps the rest: a
-    new evaluation setting keeps the trainings, and the data and the cache are left to check
-    themselves."""
-    path = out / "experiment.json"
-    if path.exists():
-        old = files.read_json(path)
-        changed = changed_fields(old, record)
-        stale = stale_outputs(old, record)
-        data_changed = any(key.startswith(DATA_FIELDS) for key in changed)
-        if stale and not force:
-            differences = record_differences(old, record)
-            raise ValueError(f"{out} holds an experiment with another configuration ({'; '.join(differences)}); "
-                             f"pass --force to remake {', '.join(stale)} there (the rest is kept), "
-                             "or choose another --out")
-        if stale:
-            if any(key in ("subject", "data_root") for key in changed):
-                stale += ("data",)
-            for name in stale:
-                shutil.rmtree(out / name, ignore_errors=True)
-            # A cache of another preset is one this experiment no longer reads.
-            for other in out.glob("cache-*"):
-                if other.name != f"cache-{record['config']['preset']}":
-                    shutil.rmtree(other, ignore_errors=True)
-            print(f"--force: another configuration ({', '.join(changed)}); removed {', '.join(stale)} from {out}",
-                  flush=True)
-            timings_path = out / "timings.json"
-            if timings_path.exists():
-                kept = {stage: seconds for stage, seconds in files.read_json(timings_path).items()
-                        if not _stale_timing(stage, stale, data_changed)}
-                files.write_json(timings_path, kept)
-    files.write_json(path, record)
+def _refuse_or_remove(out: Path, found: dict, made: dict, force: bool) -> None:
+    """Refuses stale artefacts (`stale_artefacts`) unless force, which deletes exactly those
+    and their timings, keeping the rest."""
+    if not found:
+        return
+    names = ", ".join(found)
+    if not force:
+        differences = sorted({d for listed in found.values() for d in listed})
+        raise ValueError(f"{out} holds an experiment with another configuration ({'; '.join(differences)}); "
+                         f"pass --force to remake {names} there (the rest is kept), or choose another --out")
+    for name in found:
+        for path in _paths(out, name):
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
+    timings_path = out / "timings.json"
+    if timings_path.exists():
+        dropped = {made[name][2] for name in found}
+        files.write_json(timings_path, {stage: seconds for stage, seconds in files.read_json(timings_path).items()
+                                        if stage not in dropped})
+    print(f"--force: another configuration; removed {names} from {out}", flush=True)
 
 
-def _stale_timing(stage: str, stale: tuple, data_changed: bool) -> bool:
-    """Whether a timings.json entry belongs to a stage that will run again."""
-    if stage in ("data", "preprocessing"):
-        return data_changed
-    if stage.startswith("training "):
-        return "train" in stale
-    return "eval" in stale
+class Ledger:
+    """OUT/experiment.json: the experiment's record, and under "artefacts" the record each
+    artefact was made from, noted as it starts to be made."""
+
+    def __init__(self, out: Path, record: dict):
+        self.path = out / RECORD
+        previous = files.read_json(self.path) if self.path.exists() else {}
+        self.record = {**record, "artefacts": previous.get("artefacts", {})}
+
+    def note(self, name: str, made_from: dict) -> None:
+        self.record["artefacts"][name] = made_from
+        files.write_json(self.path, self.record)
 
 
 def run(args) -> int:
     """Runs every stage for parsed arguments; returns the exit status."""
     methods = _methods(args.methods)
     subject = _subject(args)
-    config = experiment_config(args)
+    config = config_from_arguments(args)
     if args.data_root is not None:
         formats.list_sequences(args.data_root, subject)
     out = args.out or Path("runs") / f"dfaust-{subject}"
@@ -245,8 +237,10 @@ def run(args) -> int:
 
 
 def _run_owned(args, out: Path, methods: list[str], subject: str, config: ExperimentConfig) -> int:
-    record = _record(args, subject, config)
-    _claim(out, record, args.force)
+    made = artefacts(subject, args.data_root, config, methods)
+    _refuse_or_remove(out, stale_artefacts(out, made), made, args.force)
+    record = _record(subject, args.data_root, config)
+    ledger = Ledger(out, record)
     show = not args.quiet
     timings_path = out / "timings.json"
     timings = files.read_json(timings_path) if timings_path.exists() else {}
@@ -262,6 +256,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     started = time.perf_counter()
     if args.data_root is None:
         data_root = out / "data"
+        ledger.note("data", made["data"][1])
         print(f"[1/{NUM_STAGES}] 4D data: synthetic subject {subject} in {data_root}", flush=True)
         summary = generate_subject(data_root, frames=config.data.frames, show_progress=show)
         for name, s in summary["sequences"].items():
@@ -272,9 +267,10 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     timed("data", started, skipped_if_done=True)
 
     started = time.perf_counter()
-    cache_dir = out / f"cache-{args.preset}"
+    cache_dir = out / f"cache-{config.preset}"
     print(f"[2/{NUM_STAGES}] preprocessing into {cache_dir}", flush=True)
-    prepare_cache(data_root, subject, cache_dir, config, show_progress=show, force=args.force)
+    ledger.note(cache_dir.name, made[cache_dir.name][1])
+    prepare_cache(data_root, subject, cache_dir, config, show_progress=show)
     cache = Cache(cache_dir)
     frames = sum(s["frames"] for s in cache.sequences.values())
     print(f"      {len(cache.sequences)} sequences, {frames} frames")
@@ -283,6 +279,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     for method in methods:
         started = time.perf_counter()
         print(f"[3/{NUM_STAGES}] training {method}", flush=True)
+        ledger.note(f"train/{method}", made[f"train/{method}"][1])
         if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show, args.devices):
             timed(f"training {method}", started)
 
@@ -301,6 +298,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
             continue
         started = time.perf_counter()
         print(f"[4/{NUM_STAGES}] evaluating {method}" + (" (untrained)" if method in UNTRAINED else ""), flush=True)
+        ledger.note(f"eval/{method}", made[f"eval/{method}"][1])
         if method in UNTRAINED:
             _evaluate_untrained(cache, out, config, method, scan_fractions, show, args.devices)
         else:
@@ -309,13 +307,15 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
 
     started = time.perf_counter()
     print(f"[5/{NUM_STAGES}] report", flush=True)
+    ids = (*UNTRAINED, *methods)
+    configs = {kind: untrained_config(kind, config) for kind in UNTRAINED} | {m: config.with_method(m) for m in methods}
     results = {name: {} for name in report.SETS}
-    rows = {**report.UNTRAINED_NAMES, **{m: report.row_name(config.with_method(m).model) for m in methods}}
-    for method, row in rows.items():
+    for method in ids:
         scores = files.read_json(out / "eval" / f"{method}.json")
+        row = {"label": report.LABELS[method], "additions": report.row_additions(configs[method].model)}
         for name in report.SETS:
-            results[name][row] = scores[name]
-    _render(cache, out, methods, evaluation, rows)
+            results[name][method] = {**row, **scores[name]}
+    _render(cache, out, methods, evaluation)
     timed("report", started)
     report_settings = {"subject": subject, "preset": config.preset, "data_root": record["data_root"],
                        "evaluation": record["config"]["evaluation"], "config": record["config"], "methods": methods,
@@ -349,9 +349,10 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
     run_dir = out / "train" / config.model.method
     avatar, trained = load_run(run_dir, cache)
     # The run records the evaluation settings it was trained beside; this experiment's apply.
-    if trained_part(trained.to_json()) != trained_part(config.to_json()):
-        raise ValueError(f"{run_dir} was trained with another configuration than this experiment's; "
-                         "pass --force to start over")
+    differences = stale(trained.to_json(), config.to_json(), TRAINED_SECTIONS)
+    if differences:
+        raise ValueError(f"{run_dir} was trained with another configuration than this experiment's "
+                         f"({'; '.join(differences)}); pass --force to start over")
     _evaluate_avatar(cache, out, config.model.method, avatar, config.evaluation, scan_fractions, show, devices)
 
 
@@ -398,14 +399,17 @@ def _gif_sequence(cache: Cache) -> str:
     return cache.split("extrapolation")[0][0]
 
 
-def _render(cache: Cache, out: Path, methods, evaluation, rows: dict) -> None:
+def _render(cache: Cache, out: Path, methods, evaluation) -> None:
     """renders/<set>_<sequence>_frame<t>_step<s>.png for the first start's reported steps, and
-    renders/rollout_<method>.gif; rows names each method's row (`report.row_name`)."""
+    renders/rollout_<method>.gif, all made again from the evaluations' meshes, each method's
+    panel named by its label (`report.LABELS`)."""
     body = cache.body()
     faces = np.asarray(body.faces)
     meshes = {method: report.load_meshes(out / "eval" / f"{method}-meshes.npz") for method in methods}
     renders = out / "renders"
-    renders.mkdir(parents=True, exist_ok=True)
+    # Renders of an earlier evaluation's steps or methods would be shown beside these.
+    shutil.rmtree(renders, ignore_errors=True)
+    renders.mkdir(parents=True)
 
     def fitted(name, t):
         poses = cache.array(name, "poses")
@@ -418,7 +422,7 @@ def _render(cache: Cache, out: Path, methods, evaluation, rows: dict) -> None:
         if step not in shown_steps:
             continue
         t = start + step - 1
-        predictions = {rows[m]: (meshes[m][key].vertices, meshes[m][key].faces)
+        predictions = {report.LABELS[m]: (meshes[m][key].vertices, meshes[m][key].faces)
                        for m in methods if key in meshes[m]}
         report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{step:02d}.png", cache.scan(name, t),
                                  predictions, fitted(name, t), f"{name} frame {t}, rollout step {step}")

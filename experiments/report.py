@@ -24,9 +24,10 @@ from autoavatar_jax.render import (
 
 SETS = ("interpolation", "extrapolation")
 METRICS = ("scan_to_pred_mm", "volume_change_mse")
-UNTRAINED_NAMES = {"body": "Body (untrained)", "hold": "Hold (untrained)"}
+# Every row's display label by its method id; results, tables and plots are keyed by the id.
+LABELS = {"body": "Body (untrained)", "hold": "Hold (untrained)", **PAPER_NAMES}
 # Rows in the paper's order, the untrained ones first.
-METHOD_ORDER = ("Body", "Hold", "Pose", "PoseTCN", "Pose+dPose", "Ours")
+ROW_ORDER = ("body", "hold", "pose", "pose_tcn", "pose_dpose", "ours")
 
 
 def row_name(model: ModelConfig) -> str:
@@ -47,27 +48,44 @@ def row_name(model: ModelConfig) -> str:
     return f"{name} ({', '.join(additions)})" if additions else name
 
 
+def row_additions(model: ModelConfig) -> list[str]:
+    """The additions to the paper that are on in a row's model, as short labels: the body
+    prior (the last surface held for 'ours', the body for the baselines), head, hands and feet
+    kept at it, its learned retention of the held surface, and the pose derivatives' scale
+    where the method reads them."""
+    additions = []
+    if model.body_prior:
+        additions.append(f"{'hold' if model.method == 'ours' else 'body'} prior")
+    if model.prior_extremities:
+        additions.append("prior on head/hands/feet")
+    if model.retains:
+        additions.append("learned retention")
+    if model.derivative_scale != 1.0 and model.reads_derivatives:
+        additions.append(f"dPose x{model.derivative_scale:g}")
+    return additions
+
+
 # Table 1 of the paper (DFaust, 50002 and 50004): mean scan-to-prediction distance (mm) and
 # volume-change MSE after 1..30 rollout steps.
 PAPER_TABLE_1 = {
     "interpolation": {
-        "Pose": {"scan_to_pred_mm": [4.218, 4.202, 4.075, 4.240, 4.409, 4.426],
+        "pose": {"scan_to_pred_mm": [4.218, 4.202, 4.075, 4.240, 4.409, 4.426],
                  "volume_change_mse": [0.01355, 0.01305, 0.01341, 0.01367, 0.01387]},
-        "PoseTCN": {"scan_to_pred_mm": [4.068, 4.118, 4.086, 4.228, 4.405, 4.411],
-                    "volume_change_mse": [0.01364, 0.01323, 0.01350, 0.01399, 0.01416]},
-        "Pose+dPose": {"scan_to_pred_mm": [3.852, 3.841, 3.764, 3.972, 4.164, 4.156],
+        "pose_tcn": {"scan_to_pred_mm": [4.068, 4.118, 4.086, 4.228, 4.405, 4.411],
+                     "volume_change_mse": [0.01364, 0.01323, 0.01350, 0.01399, 0.01416]},
+        "pose_dpose": {"scan_to_pred_mm": [3.852, 3.841, 3.764, 3.972, 4.164, 4.156],
                        "volume_change_mse": [0.01288, 0.01247, 0.01273, 0.01311, 0.01321]},
-        "Ours": {"scan_to_pred_mm": [1.569, 1.914, 2.587, 3.627, 4.736, 5.255],
+        "ours": {"scan_to_pred_mm": [1.569, 1.914, 2.587, 3.627, 4.736, 5.255],
                  "volume_change_mse": [0.00902, 0.01053, 0.01258, 0.01456, 0.01565]},
     },
     "extrapolation": {
-        "Pose": {"scan_to_pred_mm": [4.303, 4.306, 4.308, 4.299, 4.385, 4.398],
+        "pose": {"scan_to_pred_mm": [4.303, 4.306, 4.308, 4.299, 4.385, 4.398],
                  "volume_change_mse": [0.01027, 0.01039, 0.01074, 0.01052, 0.01039]},
-        "PoseTCN": {"scan_to_pred_mm": [4.090, 4.091, 4.105, 4.119, 4.233, 4.257],
-                    "volume_change_mse": [0.01020, 0.01038, 0.01064, 0.01040, 0.01029]},
-        "Pose+dPose": {"scan_to_pred_mm": [3.984, 3.991, 4.017, 4.063, 4.162, 4.190],
+        "pose_tcn": {"scan_to_pred_mm": [4.090, 4.091, 4.105, 4.119, 4.233, 4.257],
+                     "volume_change_mse": [0.01020, 0.01038, 0.01064, 0.01040, 0.01029]},
+        "pose_dpose": {"scan_to_pred_mm": [3.984, 3.991, 4.017, 4.063, 4.162, 4.190],
                        "volume_change_mse": [0.00992, 0.01014, 0.01048, 0.01029, 0.01013]},
-        "Ours": {"scan_to_pred_mm": [1.150, 1.361, 1.834, 2.689, 3.789, 4.526],
+        "ours": {"scan_to_pred_mm": [1.150, 1.361, 1.834, 2.689, 3.789, 4.526],
                  "volume_change_mse": [0.00567, 0.00715, 0.00915, 0.01039, 0.01107]},
     },
 }
@@ -76,12 +94,15 @@ TITLES = {"scan_to_pred_mm": "Scan-to-prediction distance (mm, lower is better)"
           "volume_change_mse": "Mean squared error of volume change (lower is better)"}
 
 
-def _ordered(rows) -> list[str]:
-    def key(row):
-        base = row.split(" (")[0]
-        return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), row)
+def _ordered(ids) -> list[str]:
+    """Method ids in the paper's order (`ROW_ORDER`), any other id after them."""
+    return sorted(ids, key=lambda row: (ROW_ORDER.index(row) if row in ROW_ORDER else len(ROW_ORDER), row))
 
-    return sorted(rows, key=key)
+
+def _legend(rows: dict) -> str:
+    """One line naming the additions to the paper that are on in each row that has any."""
+    listed = [f"{row['label']}: {', '.join(row['additions'])}" for row in rows.values() if row.get("additions")]
+    return "Additions to the paper in this run's rows: " + "; ".join(listed) + "." if listed else ""
 
 
 def _cell(value, metric: str) -> str:
@@ -106,19 +127,23 @@ def markdown_tables(results: dict, settings: dict) -> str:
         lines += ["| set | method | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
         for name in SETS:
             for method in _ordered(results.get(name, {})):
-                values = (results[name][method].get(metric) or {})
-                lines.append(f"| {name} | **{method}** (this run) | "
+                row = results[name][method]
+                values = row.get(metric) or {}
+                lines.append(f"| {name} | **{row.get('label', LABELS.get(method, method))}** (this run) | "
                              + " | ".join(_cell(values.get(s), metric) for s in steps) + " |")
             for method in _ordered(PAPER_TABLE_1[name]):
                 paper = dict(zip(PAPER_STEPS[metric], PAPER_TABLE_1[name][method][metric]))
-                lines.append(f"| {name} | {method} (paper, real DFaust) | "
+                lines.append(f"| {name} | {LABELS[method]} (paper, real DFaust) | "
                              + " | ".join(_cell(paper.get(s), metric) for s in steps) + " |")
         lines.append("")
+        legend = _legend({row: entry for name in SETS for row, entry in results.get(name, {}).items()})
+        if legend and metric == METRICS[0]:
+            lines += [legend, ""]
     lines += ["Rows marked 'untrained' are the models before any training step, with the body prior (an "
               "addition to the paper): Body is the untrained Pose (the fitted body's own signed distance), "
               "Hold the untrained Ours (the last observed surface held). They are meshed and scored exactly "
               "as the trained rows, so a trained row below its untrained one shows what training added. A "
-              "'(... prior)' row was trained from that start. Rows marked 'paper' "
+              "trained row with a prior was trained from that start. Rows marked 'paper' "
               "are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, full training); they "
               "are there for scale, not as a like-for-like comparison.", ""]
     timings = settings.get("timings", {})
@@ -130,11 +155,14 @@ def markdown_tables(results: dict, settings: dict) -> str:
 
 
 def write_results(out: Path, results: dict, settings: dict) -> None:
-    """results.json, results.md and error_vs_rollout.png."""
+    """results.json, results.md and error_vs_rollout.png from results {set: {method id: {"label",
+    "additions", metric: {step: value}, "starts"}}}; the plot names each row by its label."""
     record = {**results, "settings": settings, "paper_table_1": PAPER_TABLE_1}
     files.write_json(out / "results.json", record)
     files.write_text(out / "results.md", markdown_tables(results, settings))
-    plot_error_vs_rollout(results, out / "error_vs_rollout.png")
+    labelled = {name: {rows[method].get("label", method): rows[method] for method in _ordered(rows)}
+                for name, rows in results.items()}
+    plot_error_vs_rollout(labelled, out / "error_vs_rollout.png")
 
 
 def _soft_tissue_colors(vertices, body_vertices, body_faces, vmax: float) -> np.ndarray:
