@@ -52,12 +52,14 @@ from autoavatar_jax.body.synthetic import synthetic_body  # noqa: E402
 
 SEQUENCES = ["jumping_jacks", "chicken_wings", "one_leg_jump"]
 SUBJECT_FRAMES = 12
-# The tiny experiment: the quick preset at the smallest sizes that keep every stage real
+# The tiny experiment: the smoke preset at the smallest sizes that keep every stage real
 # (a UV map of 16, a few hundred points, both training stages, both metrics, the renders).
 EXPERIMENT_ARGS = [
-    "--methods", "ours,pose", "--stage1-steps", "3", "--stage2-steps", "2", "--uv-resolution", "16",
-    "--points", "64,64,32", "--rollout-points", "32,32,16", "--steps", "1,2", "--start-every", "4",
-    "--mesh-resolution", "32", "--quiet",
+    "--preset", "smoke", "--methods", "ours,pose", "--quiet",
+    *(arg for assignment in ("train.stage1_steps=3", "train.stage2_steps=2", "model.uv_resolution=16",
+                             "train.stage1_points=64,64,32", "train.stage2_points=32,32,16", "evaluation.steps=1,2",
+                             "evaluation.every=4", "evaluation.mesh_resolution=32")
+      for arg in ("--set", assignment)),
 ]
 
 # Set by the controller of a pytest-xdist run for its workers, which then share one cache:
@@ -139,11 +141,11 @@ def tiny_experiment_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_cache(tiny_subject, tiny_experiment_dir):
-    """The quick-preset cache of the tiny subject, where the tiny experiment expects it."""
+    """The smoke-preset cache of the tiny subject, where the tiny experiment expects it."""
     from autoavatar_jax.data.prepare import prepare_cache
 
-    cache = tiny_experiment_dir / "cache-quick"
-    prepare_cache(tiny_subject, "90001", cache, "quick", show_progress=False)
+    cache = tiny_experiment_dir / "cache-smoke"
+    prepare_cache(tiny_subject, "90001", cache, "smoke", show_progress=False)
     return cache
 
 

@@ -43,7 +43,7 @@ def with_model(config: ExperimentConfig, **fields) -> ExperimentConfig:
 # The tiny experiment's 'ours' configuration (tests/conftest.py), logged and checkpointed more
 # often: train_step normalises those intervals away, so the two share one compilation per stage.
 TINY = get_config(
-    "quick", model=dict(uv_resolution=16),
+    "smoke", model=dict(uv_resolution=16),
     train=dict(stage1_steps=3, stage2_steps=2, stage1_points=(64, 64, 32), stage2_points=(32, 32, 16),
                checkpoint_every=2, log_every=1),
 )
@@ -319,13 +319,15 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
     # A preset whose other weights differ from the defaults too, so keeping them shows.
     quick_train = {**configs.PRESETS["quick"]["train"], "loss_weights": dict(surface=50.0, normal=0.3)}
     monkeypatch.setitem(configs.PRESETS["quick"], "train", quick_train)
-    argv = ["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "pose", "--surface-weight", "7.5",
-            "--learning-rate", "3e-4", "--finetune-learning-rate", "2e-6", "--stage1-steps", "5", "--seed", "3",
-            "--uv-resolution", "32", "--differentiable-rollout", "--batch", "2", "--devices", "1", "--quiet"]
+    sets = ["train.loss_weights.surface=7.5", "train.learning_rate=3e-4", "train.finetune_learning_rate=2e-6",
+            "train.stage1_steps=5", "train.seed=3", "model.uv_resolution=32", "train.differentiable_rollout=true",
+            "train.batch=2"]
+    argv = ["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "pose", "--devices", "1",
+            "--quiet", *(arg for assignment in sets for arg in ("--set", assignment))]
     assert train_module.main(argv) == 0
     config = seen["config"]
     assert isinstance(config, ExperimentConfig) and config.preset == "quick"
-    # --surface-weight replaces the preset's surface weight, keeping its other weights.
+    # A nested field replaces the preset's surface weight, keeping its other weights.
     quick_weights = get_config("quick").train.loss_weights
     assert config.train.loss_weights == dataclasses.replace(quick_weights, surface=7.5) != LossWeights(surface=7.5)
     assert config.model.method == "pose"
@@ -346,15 +348,23 @@ def test_the_command_line_reaches_the_configuration(tmp_path, monkeypatch, capsy
                               "--resume", "--preset", "paper"]) == 0
     assert seen["tensorboard"] is True and seen["resume"] and seen["show_progress"] and seen["devices"] is None
     assert seen["config"] == get_config("paper")
-    assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--checkpoint-every", "7",
-                              "--resume", "--extend"]) == 0
+    assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--set",
+                              "train.checkpoint_every=7", "--resume", "--extend"]) == 0
     assert seen["config"].train.checkpoint_every == 7 and seen["extend"]
     assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--method", "snarf"]) == 2
     assert "error: unknown method 'snarf'" in capsys.readouterr().err
-    for flag, value in (("--stage1-steps", "-5"), ("--stage2-steps", "-1"), ("--checkpoint-every", "0"),
-                        ("--batch", "0")):
-        assert train_module.main(["--cache", str(tmp_path), "--out", str(tmp_path / "run"), flag, value]) == 2
-        assert f"must be >= {0 if 'steps' in flag else 1}, got {value}" in capsys.readouterr().err
+    for field, value in (("stage1_steps", "-5"), ("stage2_steps", "-1"), ("checkpoint_every", "0"), ("batch", "0")):
+        argv = ["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--set", f"train.{field}={value}"]
+        assert train_module.main(argv) == 2
+        assert f"train.{field} must be >= {0 if 'steps' in field else 1}, got {value}" in capsys.readouterr().err
+    argv = ["--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--set", "train.stage1_steps=many"]
+    assert train_module.main(argv) == 2
+    assert "error: train.stage1_steps takes an integer, got 'many'" in capsys.readouterr().err
+    # --help lists every field with each preset's value.
+    with pytest.raises(SystemExit):
+        train_module.main(["--help"])
+    shown = capsys.readouterr().out
+    assert "train.loss_weights.surface" in shown and "model.uv_resolution" in shown and "smoke" in shown
 
 
 def test_non_finite_steps_are_skipped(data):
