@@ -118,7 +118,7 @@ def test_manifest(subject):
         "h_min": H_MIN, "h_max": H_MAX, "crop_margin_m": 0.1, "outlier_distance_m": 0.1,
         "decimation_vertices": 10000, "points": 4096,
     }  # fmt: skip
-    assert manifest["settings"] == dataclasses.asdict(prepare.ScanSettings.of(get_config("quick")))
+    assert manifest["settings"] == dataclasses.asdict(prepare.PreprocessSettings.of(get_config("quick")))
     assert opened.sequences == manifest["sequences"]
     model_file = formats.body_model_paths(root, "male").model
     with np.load(model_file) as f:
@@ -228,7 +228,7 @@ def test_flipped_scan_gives_the_same_heights(subject):
     root, cache, body, arrays = subject
     vertices, normals = posed(body, arrays["jumping_jacks"]["poses"][:1])
     scan_v, scan_f = formats.read_scan(formats.scan_path(root, SUBJECT, "jumping_jacks", 0))
-    settings = prepare.ScanSettings.of(get_config("quick"))
+    settings = prepare.PreprocessSettings.of(get_config("quick"))
     assert dataclasses.asdict(settings) == Cache(cache).manifest["settings"]
     frame = prepare.prepare_frame(scan_v, scan_f, vertices[0], normals[0], settings, 0)
     flipped = prepare.prepare_frame(scan_v, scan_f[:, ::-1], vertices[0], normals[0], settings, 0)
@@ -436,15 +436,15 @@ def test_frames_of_other_scan_frames_are_not_reused(subject, tmp_path, monkeypat
 def test_refuses_a_cache_made_with_other_settings(subject, tmp_path, monkeypatch):
     root, cache, _, _ = subject
     copy = copy_cache(cache, tmp_path)
-    with pytest.raises(ValueError, match=r"settings.points: the cache has 4096, this run wants 20000.*--force"):
+    with pytest.raises(ValueError, match=r"settings.points: 4096 there, 20000 now.*--force"):
         prepare.prepare_cache(root, SUBJECT, copy, config="paper", show_progress=False)
     # An ExperimentConfig counts by its settings too: here the model's height range.
     higher = get_config("quick", model={"h_max": 0.1})
-    with pytest.raises(ValueError, match=r"settings.h_max: the cache has 0.08, this run wants 0.1.*--force"):
+    with pytest.raises(ValueError, match=r"settings.h_max: 0.08 there, 0.1 now.*--force"):
         prepare.prepare_cache(root, SUBJECT, copy, higher, show_progress=False)
     for name, edit in (
         ("subject", lambda r: r.update(subject="50002")),
-        ("body model sha256", lambda r: r["body_model"].update(sha256="0" * 64)),
+        ("body_model.sha256", lambda r: r["body_model"].update(sha256="0" * 64)),
         ("data_root", lambda r: r.update(data_root="/elsewhere")),
     ):
         edited = copy_cache(cache, tmp_path / name.replace(" ", "_"))
@@ -549,9 +549,11 @@ def test_cli_on_a_finished_cache(subject, monkeypatch, capsys):
     assert prepare.main(argv) == 0
     printed = capsys.readouterr().out
     assert all(f"{name}" in printed for name in SEQUENCES) and "ready" in printed
-    # --points overrides the preset's pool size, and so asks for another cache.
-    assert prepare.main(argv + ["--points", "100"]) == 2
-    assert "settings.points: the cache has 4096, this run wants 100" in capsys.readouterr().err
+    # --set data.points overrides the preset's pool size, and so asks for another cache.
+    assert prepare.main(argv + ["--set", "data.points=100"]) == 2
+    assert "settings.points: 4096 there, 100 now" in capsys.readouterr().err
+    assert prepare.main(argv + ["--set", "data.point=100"]) == 2
+    assert "data has no field 'point'" in capsys.readouterr().err
 
 
 def test_reader_errors(subject):

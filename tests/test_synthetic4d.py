@@ -16,7 +16,7 @@ from autoavatar_jax.data import formats, synthetic4d
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate, soft_vertices
 from autoavatar_jax.data.synthetic4d import (
-    ScanSettings,
+    CaptureSettings,
     error_budget,
     fitted_poses,
     generate_subject,
@@ -202,7 +202,7 @@ def test_the_tissue_not_the_fit_dominates_the_soft_regions(synthetic):
     model, _ = synthetic
     poses = motion("jumping_jacks", 120)
     tissue = simulate(model, poses)
-    fitted = fitted_poses(np.random.default_rng(0), poses, ScanSettings())
+    fitted = fitted_poses(np.random.default_rng(0), poses, CaptureSettings())
     truth = {"true_poses": poses, "fitted_poses": fitted, "static_tissue": tissue["static"],
              "dynamic_tissue": tissue["dynamic"]}
     budget = error_budget(model, truth)
@@ -257,7 +257,7 @@ def test_a_re_run_with_other_settings_leaves_nothing_of_the_earlier_one(tmp_path
         with pytest.raises(ValueError, match=f"frames must be a positive number of frames .*got {frames}"):
             generate_subject(root, frames=frames, sequences=["knees"], body=small_body, show_progress=False)
     assert synthetic4d.main(["--out", str(root), "--frames", "0", "--sequences", "knees"]) == 2
-    assert "error: frames must be a positive number" in capsys.readouterr().err
+    assert "error: data.frames must be a positive number" in capsys.readouterr().err
 
 
 def test_motions_and_bad_names(small_body):
