@@ -42,6 +42,7 @@ from autoavatar_jax.configs import (
     ExperimentConfig,
     add_config_arguments,
     config_from_arguments,
+    config_from_json,
     stale,
 )
 from autoavatar_jax.data import formats
@@ -168,19 +169,29 @@ def _paths(out: Path, name: str) -> list[Path]:
     return [out / name]
 
 
-def stale_artefacts(out: Path, made: dict) -> dict[str, list[str]]:
+def stale_artefacts(out: Path, made: dict, methods) -> dict[str, list[str]]:
     """The artefacts of OUT that are not what `made` (`artefacts`) asks for, each with what
-    differs (`configs.stale`): each is compared with the record OUT/experiment.json keeps of
-    what it was made from (one made before such records were kept: the experiment's record)."""
+    differs (`configs.stale`) from the record OUT/experiment.json keeps of what it was made
+    from. An experiment.json written before those records were kept stands for all of them:
+    its configuration is what each artefact was made from."""
     path = out / RECORD
     if not path.exists():
         return {}
     recorded = files.read_json(path)
-    ledger = recorded.get("artefacts", {})
+    ledger = recorded.get("artefacts")
+    if ledger is None:
+        try:
+            old = config_from_json(recorded["config"])
+        except (KeyError, ValueError) as error:
+            reason = f"{path} is of an older version than this one can compare ({error})"
+            return {name: [reason] for name in made if any(p.exists() for p in _paths(out, name))}
+        root = recorded.get("data_root")
+        ledger = {name: entry[1] for name, entry in
+                  artefacts(recorded.get("subject"), root and Path(root), old, methods).items()}
     found = {}
     for name, (kind, wanted, _) in made.items():
         if any(p.exists() for p in _paths(out, name)):
-            differences = stale(ledger.get(name, recorded), wanted, INPUTS[kind])
+            differences = stale(ledger.get(name, {}), wanted, INPUTS[kind])
             if differences:
                 found[name] = differences
     return found
@@ -238,7 +249,7 @@ def run(args) -> int:
 
 def _run_owned(args, out: Path, methods: list[str], subject: str, config: ExperimentConfig) -> int:
     made = artefacts(subject, args.data_root, config, methods)
-    _refuse_or_remove(out, stale_artefacts(out, made), made, args.force)
+    _refuse_or_remove(out, stale_artefacts(out, made, methods), made, args.force)
     record = _record(subject, args.data_root, config)
     ledger = Ledger(out, record)
     show = not args.quiet

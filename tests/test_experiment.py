@@ -15,17 +15,20 @@ from experiments import dfaust, report
 
 from helpers import count_writes
 
-# The quick preset's Ours row: every addition to the paper that is on, named.
-OURS_ROW = "Ours (hold prior, prior on head/hands/feet, learned retention, dPose x60)"
-POSE_ROW = "Pose (body prior, prior on head/hands/feet)"
+# The smoke (and quick) preset's additions to the paper in the Ours and Pose rows.
+OURS_ADDITIONS = ["hold prior", "prior on head/hands/feet", "learned retention", "dPose x60"]
+POSE_ADDITIONS = ["body prior", "prior on head/hands/feet"]
 
 
 def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     out = tiny_experiment
     results = json.loads((out / "results.json").read_text())
     for split, starts in (("interpolation", 1), ("extrapolation", 2)):
-        for method in (OURS_ROW, POSE_ROW, "Body (untrained)", "Hold (untrained)"):
+        assert list(results[split]) == ["body", "hold", "ours", "pose"]
+        for method, label in (("ours", "Ours"), ("pose", "Pose"), ("body", "Body (untrained)"),
+                              ("hold", "Hold (untrained)")):
             scores = results[split][method]
+            assert scores["label"] == label
             # 12 frames, a start every 4 with 3 before and 2 from it: interpolation [6, 12)
             # starts at 10 only, extrapolation [0, 12) at 4 and 8.
             assert scores["starts"] == starts
@@ -33,11 +36,23 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
             assert all(0.0 < d < 50.0 for d in distance), distance
             volume = scores["volume_change_mse"]["2"]
             assert 0.0 <= volume < 1.0
+        assert results[split]["ours"]["additions"] == OURS_ADDITIONS
+        assert results[split]["pose"]["additions"] == POSE_ADDITIONS
+        # The untrained rows are the models the trainings start from.
+        assert results[split]["hold"]["additions"] == OURS_ADDITIONS
     assert results["settings"]["evaluation"]["steps"] == [1, 2]
-    assert results["paper_table_1"]["extrapolation"]["Ours"]["scan_to_pred_mm"][0] == 1.150
+    assert results["paper_table_1"]["extrapolation"]["ours"]["scan_to_pred_mm"][0] == 1.150
     markdown = (out / "results.md").read_text()
-    assert f"**{OURS_ROW}** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
+    assert "**Ours** (this run)" in markdown and "Ours (paper, real DFaust)" in markdown
     assert "**Hold (untrained)** (this run)" in markdown and "Rows marked 'untrained'" in markdown
+    # Rows in the paper's order, the additions once in a legend instead of in the rows.
+    table = markdown.split("## ")[1]
+    assert [table.index(f"| interpolation | **{label}** (this run)") for label in
+            ("Body (untrained)", "Hold (untrained)", "Pose", "Ours")] == sorted(
+        table.index(f"| interpolation | **{label}** (this run)") for label in
+        ("Body (untrained)", "Hold (untrained)", "Pose", "Ours"))
+    assert markdown.count("Additions to the paper in this run's rows: ") == 1
+    assert f"Ours: {', '.join(OURS_ADDITIONS)}" in markdown
     assert (out / "error_vs_rollout.png").stat().st_size > 10_000
     assert sorted(p.name for p in (out / "renders").glob("*.gif")) == ["rollout_ours.gif", "rollout_pose.gif"]
     assert len(list((out / "renders").glob("*.png"))) >= 2
@@ -61,8 +76,8 @@ def test_the_size_flags_reach_the_training_runs(tiny_experiment):
         assert config.model.uv_resolution == 16 and config.model.method == method
         assert config.train.stage1_points == (64, 64, 32) and config.train.stage2_points == (32, 32, 16)
         assert (config.train.stage1_steps, config.train.stage2_steps) == (3, 2)
-        # Everything else is the quick preset's, and the experiment records the same tree.
-        assert config.model.neighbours == get_config("quick").model.neighbours and config.model.body_prior
+        # Everything else is the smoke preset's, and the experiment records the same tree.
+        assert config.model.neighbours == get_config("smoke").model.neighbours and config.model.body_prior
         assert {**config.to_json(), "model": {**config.to_json()["model"], "method": "ours"}} == recorded
 
 
@@ -89,7 +104,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     from autoavatar_jax.runs import load_run
 
     out = tiny_experiment
-    cache = Cache(out / "cache-quick")
+    cache = Cache(out / "cache-smoke")
     avatar, config = load_run(out / "train" / "ours", cache)
     params, context, model_config = avatar.params, avatar.context, avatar.config
     net = AutoAvatar(model_config)
@@ -118,7 +133,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     sdf2 = jax.jit(sdf_of(second, poses[11]))
 
     assert settings.mesh_resolution == 32
-    scores = json.loads((out / "results.json").read_text())["interpolation"][OURS_ROW]
+    scores = json.loads((out / "results.json").read_text())["interpolation"]["ours"]
     for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):
         body = pose_body(context.body, poses[frame : frame + 1])[0][0]
         grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
@@ -171,7 +186,7 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
     from autoavatar_jax.runs import RunDir, untrained_avatar
 
     out = tiny_experiment
-    cache = Cache(out / "cache-quick")
+    cache = Cache(out / "cache-smoke")
     config = RunDir(out / "train" / "ours").config()
     arrays = cache.arrays("chicken_wings")
     scan = cache.scan("chicken_wings", 10)[0]
@@ -187,7 +202,7 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
     axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
     points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
     explicit = {"body": vertices, "hold": vertices + held[:, None] * normals}
-    for kind, row in (("body", "Body (untrained)"), ("hold", "Hold (untrained)")):
+    for kind in ("body", "hold"):
         avatar = untrained_avatar(cache, untrained_config(kind, config))
         m = avatar.config
         poses = np.asarray(arrays["poses"][10 - m.pose_frames + 1 : 11])
@@ -196,10 +211,10 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
         mesh_vertices, mesh_faces, _, _ = marching_cubes(sdf, 0.0, spacing=(grid.voxel,) * 3)
         mesh = trimesh.Trimesh(mesh_vertices + grid.origin, mesh_faces, process=False)
         by_hand = 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
-        np.testing.assert_allclose(results[row]["scan_to_pred_mm"]["1"], by_hand, rtol=2e-2, err_msg=row)
+        np.testing.assert_allclose(results[kind]["scan_to_pred_mm"]["1"], by_hand, rtol=2e-2, err_msg=kind)
         surface = trimesh.Trimesh(explicit[kind], np.asarray(body.faces), process=False)
         to_surface = 1000.0 * trimesh.proximity.closest_point(surface, scan)[1].mean()
-        assert abs(by_hand - to_surface) < 0.5 * grid.voxel * 1000.0, (row, by_hand, to_surface)
+        assert abs(by_hand - to_surface) < 0.5 * grid.voxel * 1000.0, (kind, by_hand, to_surface)
 
 
 def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):
@@ -216,7 +231,7 @@ def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experime
 
     from helpers import perturbed
 
-    cache = Cache(tiny_experiment / "cache-quick")
+    cache = Cache(tiny_experiment / "cache-smoke")
     trained, _ = load_run(tiny_experiment / "train" / "pose", cache)
     avatar = Avatar(perturbed(trained.params, 2, 1e-2), trained.context, trained.config)
     arrays = cache.arrays("chicken_wings")
@@ -252,68 +267,110 @@ def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_a
 
 
 def test_another_configuration_is_refused(tiny_experiment, tiny_subject, experiment_args, capsys):
-    changed = [a if a != "32" else "64" for a in experiment_args]
+    changed = [*experiment_args, "--set", "evaluation.mesh_resolution=64"]
     assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(tiny_experiment), *changed]) == 2
     error = capsys.readouterr().err
-    assert "another configuration" in error and "mesh_resolution" in error and "--force" in error
+    assert "another configuration" in error and "evaluation.mesh_resolution: 32 there, 64 now" in error
+    # Only the evaluations are stale: the trainings and the cache are kept.
+    assert "--force to remake eval/body, eval/hold, eval/ours, eval/pose there" in error
 
 
 def test_scoring_refuses_a_run_trained_with_another_configuration(tiny_experiment):
-    cache = Cache(tiny_experiment / "cache-quick")
+    cache = Cache(tiny_experiment / "cache-smoke")
     _, trained = load_run(tiny_experiment / "train" / "pose", cache)
     other = dataclasses.replace(trained, train=dataclasses.replace(trained.train, seed=trained.train.seed + 1))
     with pytest.raises(ValueError, match=r"train/pose was trained with another configuration.*--force"):
         dfaust._evaluate_method(cache, tiny_experiment, other, scan_fractions=None, show=False)
 
 
-def test_force_remakes_only_what_the_change_makes_stale(tmp_path, capsys):
+def test_force_remakes_exactly_the_stale_artefacts(tmp_path, capsys):
+    from autoavatar_jax.configs import get_config, parse_overrides
+
     out = tmp_path / "out"
-    record = {"subject": "90001", "data_root": None,
-              "config": {"preset": "quick", "data": {"frames": 180}, "model": {"h_min": -0.02, "method": "ours"},
-                         "train": {"stage1_steps": 750}, "evaluation": {"every": 20}}}
+    config = get_config("smoke")
+    timings = {"data": 1.0, "preprocessing": 2.0, "training ours": 3.0, "evaluation ours": 4.0,
+               "evaluation body": 5.0, "evaluation hold": 6.0, "report": 7.0}
 
-    def made_with(record):
-        for entry in ("train/ours", "eval", "renders", "data/DFaust_67", "cache-quick", "cache-paper"):
-            (out / entry).mkdir(parents=True, exist_ok=True)
+    def made_with(config, ledger=True):
+        made = dfaust.artefacts("90001", None, config, ["ours"])
+        for name in made:
+            for path in dfaust._paths(out, name):
+                if path.suffix:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_text("{}")
+                else:
+                    path.mkdir(parents=True, exist_ok=True)
+        record = dfaust._record("90001", None, config)
+        if ledger:
+            record["artefacts"] = {name: entry[1] for name, entry in made.items()}
         files.write_json(out / "experiment.json", record)
-        files.write_json(out / "timings.json", {"data": 1.0, "preprocessing": 2.0, "training ours": 3.0,
-                                                "evaluation ours": 4.0, "report": 5.0})
+        files.write_json(out / "timings.json", timings)
 
-    def changed(section, **fields):
-        new = json.loads(json.dumps(record))
-        (new["config"][section] if section else new).update(fields)
-        return new
+    def changed(*assignments):
+        return dfaust.artefacts("90001", None, get_config("smoke", parse_overrides(assignments)), ["ours"])
 
     def left():
-        kept = {entry for entry in ("train", "eval", "renders", "data", "cache-quick", "cache-paper")
-                if (out / entry).exists()}
+        kept = {name for name in dfaust.artefacts("90001", None, config, ["ours"])
+                if any(path.exists() for path in dfaust._paths(out, name))}
         return kept, set(files.read_json(out / "timings.json"))
 
-    dfaust._claim(tmp_path / "fresh", record, force=False)
-    assert files.read_json(tmp_path / "fresh" / "experiment.json") == record
-    made_with(record)
-    with pytest.raises(ValueError, match=r"evaluation.every: 20 there, 10 now.*--force to remake eval, renders"):
-        dfaust._claim(out, changed("evaluation", every=10), force=False)
-    assert files.read_json(out / "experiment.json") == record  # refused: nothing touched
-    dfaust._claim(out, record, force=False)  # the same configuration claims it as it is
-    assert left()[0] == {"train", "eval", "renders", "data", "cache-quick", "cache-paper"}
+    everything = {"data", "cache-smoke", "train/ours", "eval/body", "eval/hold", "eval/ours"}
+    assert dfaust.stale_artefacts(tmp_path / "fresh", changed(), ["ours"]) == {}
+    made_with(config)
+    assert dfaust.stale_artefacts(out, changed(), ["ours"]) == {}
+    new = changed("evaluation.every=10")
+    found = dfaust.stale_artefacts(out, new, ["ours"])
+    assert found == {name: ["config.evaluation.every: 8 there, 10 now"] for name in ("eval/body", "eval/hold",
+                                                                                        "eval/ours")}
+    with pytest.raises(ValueError, match=r"evaluation.every: 8 there, 10 now.*--force to remake eval/body, "
+                                         r"eval/hold, eval/ours there"):
+        dfaust._refuse_or_remove(out, found, new, force=False)
+    assert left() == (everything, set(timings))  # refused: nothing touched
+    dfaust._refuse_or_remove(out, found, new, force=True)
+    assert left() == ({"data", "cache-smoke", "train/ours"}, {"data", "preprocessing", "training ours", "report"})
+    assert "removed eval/body, eval/hold, eval/ours" in capsys.readouterr().out
 
-    dfaust._claim(out, changed("evaluation", every=10), force=True)
-    assert left() == ({"train", "data", "cache-quick"}, {"data", "preprocessing", "training ours"})
-    assert files.read_json(out / "experiment.json") == changed("evaluation", every=10)
-    assert "removed eval, renders" in capsys.readouterr().out
+    # Each change makes stale what reads the changed field, and nothing else.
+    for assignment, stale in (("train.stage1_steps=100", {"train/ours", "eval/ours"}),
+                              ("train.seed=1", {"train/ours", "eval/ours", "eval/body", "eval/hold"}),
+                              ("model.h_min=-0.03", everything - {"data"}),
+                              ("data.points=100", everything - {"data"}),
+                              ("data.frames=20", everything)):
+        made_with(config)
+        new = changed(assignment)
+        assert set(dfaust.stale_artefacts(out, new, ["ours"])) == stale, assignment
+        dfaust._refuse_or_remove(out, dfaust.stale_artefacts(out, new, ["ours"]), new, force=True)
+        assert left()[0] == everything - stale, assignment
+    # An experiment.json of before the artefacts' records: each artefact was made from it.
+    made_with(config, ledger=False)
+    assert set(dfaust.stale_artefacts(out, changed("train.stage1_steps=100"), ["ours"])) == {"train/ours", "eval/ours"}
 
-    made_with(record)
-    dfaust._claim(out, changed("train", stage1_steps=100), force=True)
-    assert left() == ({"data", "cache-quick"}, {"data", "preprocessing"})
 
-    made_with(record)
-    dfaust._claim(out, changed("model", h_min=-0.03), force=True)
-    assert left() == ({"data", "cache-quick"}, set())
+def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, tiny_subject, experiment_args,
+                                                                tmp_path, capsys, monkeypatch):
+    """An evaluation setting changed with --force: the trainings, the cache and the data are
+    kept, every evaluation is made again, and the ledger records what it was made from."""
+    import shutil
 
-    made_with(record)
-    dfaust._claim(out, changed(None, data_root="/elsewhere"), force=True)
-    assert left() == ({"cache-quick"}, set())
+    out = tmp_path / "copy"
+    shutil.copytree(tiny_experiment, out)
+    writes = count_writes(monkeypatch, files)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a kept artefact was made again")
+
+    monkeypatch.setattr(dfaust, "train", refuse)
+    monkeypatch.setattr(dfaust, "prepare_cache", refuse)
+    changed = [*experiment_args, "--set", "evaluation.steps=1"]
+    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *changed, "--force"]) == 0
+    printed = capsys.readouterr().out
+    assert "removed eval/body, eval/hold, eval/ours, eval/pose" in printed
+    assert printed.count("finished before") == 2 and "done before" not in printed
+    assert not [w for w in writes if "/train/" in w], writes
+    ledger = files.read_json(out / "experiment.json")["artefacts"]
+    assert ledger["eval/ours"]["config"]["evaluation"]["steps"] == [1]
+    assert ledger["train/ours"]["config"]["evaluation"]["steps"] == [1, 2]  # made beside the old ones
+    assert list(json.loads((out / "results.json").read_text())["interpolation"]["ours"]["scan_to_pred_mm"]) == ["1"]
 
 
 def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):
@@ -327,14 +384,16 @@ def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):
     assert dfaust.main(["--data-root", str(tmp_path / "empty"), "--out", str(tmp_path / "d")]) == 2
     error = capsys.readouterr().err
     assert "missing folder" in error and "DFaust_67" in error
-    assert dfaust.main(["--points", "64,64", "--out", str(tmp_path / "e")]) == 2
-    assert "--points takes three positive counts" in capsys.readouterr().err
-    # Counts are checked with the configuration, before any data is made.
-    for flag, value, expected in (("--stage2-steps", "-3", "train.stage2_steps must be >= 0, got -3"),
-                                  ("--frames", "0", "data.frames must be a positive number of frames"),
-                                  ("--batch", "0", "train.batch must be >= 1, got 0"),
-                                  ("--start-every", "0", "evaluation.every")):
-        assert dfaust.main([flag, value, "--out", str(tmp_path / "f")]) == 2
+    assert dfaust.main(["--set", "train.stage1_points=64,64", "--out", str(tmp_path / "e")]) == 2
+    assert "train.stage1_points takes three positive integers" in capsys.readouterr().err
+    # Values are checked with the configuration, before any data is made.
+    for assignment, expected in (("train.stage2_steps=-3", "train.stage2_steps must be >= 0, got -3"),
+                                 ("data.frames=0", "data.frames must be a positive number of frames"),
+                                 ("train.batch=0", "train.batch must be >= 1, got 0"),
+                                 ("evaluation.every=0", "evaluation.every"),
+                                 ("evaluation.every=often", "evaluation.every takes an integer, got 'often'"),
+                                 ("evaluation.evry=2", "evaluation has no field 'evry'")):
+        assert dfaust.main(["--set", assignment, "--out", str(tmp_path / "f")]) == 2
         assert expected in capsys.readouterr().err
     assert not any((tmp_path / name).exists() for name in "abdef")
 
@@ -354,8 +413,8 @@ def test_an_unwritable_out_is_one_line_naming_it(tmp_path, tiny_subject, tiny_ca
         "synthetic4d": lambda: synthetic4d.main(["--out", str(out), "--frames", "2", "--sequences", "hips"]),
         "prepare": lambda: prepare.main(["--data-root", str(tiny_subject), "--subject", "90001", "--out", str(out),
                                          "--quiet"]),
-        "train": lambda: train.main(["--cache", str(tiny_cache), "--out", str(out), "--uv-resolution", "16",
-                                     "--quiet"]),
+        "train": lambda: train.main(["--cache", str(tiny_cache), "--out", str(out), "--set",
+                                     "model.uv_resolution=16", "--quiet"]),
         "dfaust": lambda: dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args]),
         "animate": lambda: animate.main(["--run", str(tiny_experiment / "train" / "ours"), "--motion",
                                          "synthetic:dance", "--frames", "5", "--out", str(out), "--quiet"]),
@@ -379,20 +438,21 @@ def test_evaluation_bookkeeping_of_the_settings():
         EvaluationConfig(mesh_resolution=48)
 
 
-def test_row_names_say_which_additions_to_the_paper_are_on():
+def test_rows_list_the_additions_to_the_paper_that_are_on():
     from autoavatar_jax.configs import get_config
 
-    paper = {m: report.row_name(get_config("paper").with_method(m).model) for m in ("ours", "pose", "pose_dpose")}
-    assert paper == {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose"}
-    quick = {m: report.row_name(get_config("quick").with_method(m).model) for m in ("ours", "pose", "pose_dpose")}
+    paper = {m: report.row_additions(get_config("paper").with_method(m).model) for m in ("ours", "pose", "pose_dpose")}
+    assert paper == {"ours": [], "pose": [], "pose_dpose": []}
+    quick = {m: report.row_additions(get_config("quick").with_method(m).model) for m in ("ours", "pose", "pose_dpose")}
     # Pose reads no derivatives, so their scale is no part of its model.
-    extremities = "prior on head/hands/feet"
-    assert quick == {"ours": OURS_ROW, "pose": f"Pose (body prior, {extremities})",
-                     "pose_dpose": f"Pose+dPose (body prior, {extremities}, dPose x60)"}
+    assert quick == {"ours": OURS_ADDITIONS, "pose": POSE_ADDITIONS,
+                     "pose_dpose": [*POSE_ADDITIONS, "dPose x60"]}
     # The hold prior alone, without the learned retention; only a model that holds heights has one.
     holding = dataclasses.replace(get_config("quick").model, learned_retention=False, prior_extremities=False)
-    assert report.row_name(holding) == "Ours (hold prior, dPose x60)"
-    assert report.row_name(dataclasses.replace(holding, method="pose", learned_retention=True)) == "Pose (body prior)"
-    rows = [*quick.values(), "Hold (untrained)", "Body (untrained)", "Pose+dPose"]
-    assert report._ordered(rows) == ["Body (untrained)", "Hold (untrained)", quick["pose"], "Pose+dPose",
-                                     quick["pose_dpose"], OURS_ROW]
+    assert report.row_additions(holding) == ["hold prior", "dPose x60"]
+    assert report.row_additions(dataclasses.replace(holding, method="pose", learned_retention=True)) == ["body prior"]
+    # Rows are ordered by method id, as the paper lists them.
+    assert report._ordered(["ours", "pose_dpose", "hold", "pose", "body", "pose_tcn"]) == [
+        "body", "hold", "pose", "pose_tcn", "pose_dpose", "ours"]
+    assert {report.LABELS[m] for m in report.ROW_ORDER} == {"Body (untrained)", "Hold (untrained)", "Pose",
+                                                             "PoseTCN", "Pose+dPose", "Ours"}
