@@ -40,7 +40,7 @@ def check_batch(batch: int, mesh: Mesh) -> None:
     if batch % mesh.size:
         raise ValueError(
             f"train.batch = {batch} windows cannot be split evenly over {mesh.size} devices: use a "
-            f"multiple of {mesh.size} (--batch) or fewer devices (--devices)"
+            f"multiple of {mesh.size} (--set train.batch=N) or fewer devices (--devices)"
         )
 
 

@@ -18,17 +18,17 @@ from autoavatar_jax.host import keep_freed_host_memory
 keep_freed_host_memory()
 
 # The tests' models are tiny and run a few steps, so compiling is most of their time: LLVM at
-# -O1 instead of XLA:CPU's -O2 compiles the same HLO programs faster (the tiny experiment's
-# training updates by 16-33 %, its initialisations by half), and every comparison a test makes
-# is between programs built alike.
+# -O1 instead of XLA:CPU's -O2 compiles the same HLO programs faster (docs/experiments.md), and
+# every comparison a test makes is between programs built alike.
 # Under pytest-xdist each worker gets one core's worth of XLA threads: two workers that each
 # ran a two-thread pool on two cores would only take turns.
 test_flags = ["--xla_backend_optimization_level=1"]
 if os.environ.get("PYTEST_XDIST_WORKER"):
     test_flags.append("--xla_cpu_multi_thread_eigen=false")
-# XLA:CPU's older loop emitters compile the tiny experiment's training updates 30-40 % faster
-# than its MLIR fusion emitters. A flag this XLA does not know aborts the process that reads
-# it, so the controller tries it in a child first (pytest-xdist's workers inherit the result).
+# XLA:CPU's older loop emitters compile the tiny experiment's training updates faster than its
+# MLIR fusion emitters (docs/experiments.md). A flag this XLA does not know aborts the process
+# that reads it, so the controller tries it in a child first (pytest-xdist's workers inherit
+# the result).
 LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 
 

@@ -117,7 +117,7 @@ def test_a_sharded_step_equals_the_single_device_step(two_devices):
 
 def test_an_odd_batch_is_refused_naming_the_devices(two_devices):
     message = two_devices["odd_batch_error"]
-    assert "train.batch = 3" in message and "2 devices" in message and "--batch" in message
+    assert "train.batch = 3" in message and "2 devices" in message and "--set train.batch=N" in message
 
 
 def test_sharded_evaluation_starts_equal_the_single_device_rollouts(two_devices):
