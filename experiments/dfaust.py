@@ -221,18 +221,14 @@ def _refuse_or_remove(out: Path, found: dict, made: dict, force: bool) -> None:
     print(f"--force: another configuration; removed {names} from {out}", flush=True)
 
 
-class Ledger:
-    """OUT/experiment.json: the experiment's record, and under "artefacts" the record each
-    artefact was made from, noted as it starts to be made."""
-
-    def __init__(self, out: Path, record: dict):
-        self.path = out / RECORD
-        previous = files.read_json(self.path) if self.path.exists() else {}
-        self.record = {**record, "artefacts": previous.get("artefacts", {})}
-
-    def note(self, name: str, made_from: dict) -> None:
-        self.record["artefacts"][name] = made_from
-        files.write_json(self.path, self.record)
+def _write_record(out: Path, record: dict, made: dict) -> None:
+    """OUT/experiment.json: the experiment's record, and under "artefacts" what each artefact
+    was made from. Once the stale ones are gone, every artefact this run keeps or makes is
+    (or is about to be) made from its record in `made`; other entries (methods not run now)
+    are kept."""
+    path = out / RECORD
+    previous = files.read_json(path).get("artefacts", {}) if path.exists() else {}
+    files.write_json(path, {**record, "artefacts": {**previous, **{name: entry[1] for name, entry in made.items()}}})
 
 
 def run(args) -> int:
@@ -251,7 +247,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     made = artefacts(subject, args.data_root, config, methods)
     _refuse_or_remove(out, stale_artefacts(out, made, methods), made, args.force)
     record = _record(subject, args.data_root, config)
-    ledger = Ledger(out, record)
+    _write_record(out, record, made)
     show = not args.quiet
     timings_path = out / "timings.json"
     timings = files.read_json(timings_path) if timings_path.exists() else {}
@@ -267,7 +263,6 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     started = time.perf_counter()
     if args.data_root is None:
         data_root = out / "data"
-        ledger.note("data", made["data"][1])
         print(f"[1/{NUM_STAGES}] 4D data: synthetic subject {subject} in {data_root}", flush=True)
         summary = generate_subject(data_root, frames=config.data.frames, show_progress=show)
         for name, s in summary["sequences"].items():
@@ -280,7 +275,6 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     started = time.perf_counter()
     cache_dir = out / f"cache-{config.preset}"
     print(f"[2/{NUM_STAGES}] preprocessing into {cache_dir}", flush=True)
-    ledger.note(cache_dir.name, made[cache_dir.name][1])
     prepare_cache(data_root, subject, cache_dir, config, show_progress=show)
     cache = Cache(cache_dir)
     frames = sum(s["frames"] for s in cache.sequences.values())
@@ -290,7 +284,6 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     for method in methods:
         started = time.perf_counter()
         print(f"[3/{NUM_STAGES}] training {method}", flush=True)
-        ledger.note(f"train/{method}", made[f"train/{method}"][1])
         if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show, args.devices):
             timed(f"training {method}", started)
 
@@ -309,7 +302,6 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
             continue
         started = time.perf_counter()
         print(f"[4/{NUM_STAGES}] evaluating {method}" + (" (untrained)" if method in UNTRAINED else ""), flush=True)
-        ledger.note(f"eval/{method}", made[f"eval/{method}"][1])
         if method in UNTRAINED:
             _evaluate_untrained(cache, out, config, method, scan_fractions, show, args.devices)
         else:

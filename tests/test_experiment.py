@@ -348,8 +348,8 @@ def test_force_remakes_exactly_the_stale_artefacts(tmp_path, capsys):
 
 def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, tiny_subject, experiment_args,
                                                                 tmp_path, capsys, monkeypatch):
-    """An evaluation setting changed with --force: the trainings, the cache and the data are
-    kept, every evaluation is made again, and the ledger records what it was made from."""
+    """An evaluation setting changed with --force: the trainings and the cache are kept, every
+    evaluation is made again, and experiment.json records what each artefact is made from."""
     import shutil
 
     out = tmp_path / "copy"
@@ -369,7 +369,7 @@ def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, 
     assert not [w for w in writes if "/train/" in w], writes
     ledger = files.read_json(out / "experiment.json")["artefacts"]
     assert ledger["eval/ours"]["config"]["evaluation"]["steps"] == [1]
-    assert ledger["train/ours"]["config"]["evaluation"]["steps"] == [1, 2]  # made beside the old ones
+    assert {"cache-smoke", "train/ours", "train/pose", "eval/body", "eval/hold", "eval/pose"} <= set(ledger)
     assert list(json.loads((out / "results.json").read_text())["interpolation"]["ours"]["scan_to_pred_mm"]) == ["1"]
 
 
