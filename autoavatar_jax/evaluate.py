@@ -110,13 +110,13 @@ def frame_at(result: Rollout, start: int, step: int) -> Frame:
 
 def _decode(args, points):
     avatar, frame = args
-    return avatar.sdf(frame, points)
+    return avatar.sdf(frame, points, evaluation=True)
 
 
 @jax.jit
 def inside_test(avatar: Avatar, frame: Frame, points):
     """Whether world points (P,3) lie inside a frame's predicted surface: (P,) bool."""
-    return avatar.sdf(frame, points) < 0.0
+    return avatar.sdf(frame, points, evaluation=True) < 0.0
 
 
 def frame_mesh(avatar: Avatar, frame: Frame, settings: EvaluationConfig) -> MeshResult:

@@ -5,6 +5,7 @@
     RUN/metrics.jsonl    one JSON object per logged step
     RUN/events.*         TensorBoard event files of the same values (when enabled)
     RUN/checkpoints/     orbax checkpoints of the TrainState, leaves keyed by their names
+    RUN/original.npz     an imported checkpoint's raster and observers (`model.original.with_assets`)
 
 `RunDir` is the one reader and writer of that layout; `load_run` turns a finished run into an
 `Avatar`. A run's configuration is fixed when it starts: resuming it with another is refused,
@@ -28,6 +29,7 @@ import orbax.checkpoint as ocp
 from autoavatar_jax import files
 from autoavatar_jax.configs import TRAINED_SECTIONS, ExperimentConfig, TrainConfig, config_from_json, stale
 from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.model import original
 from autoavatar_jax.model.autoavatar import AutoAvatar, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.sharding import is_main_process
@@ -329,6 +331,8 @@ def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, Experi
     if cache.body_sha256 != record["body_sha256"]:
         raise ValueError(f"{run.path} was trained on another body model than {cache.path}'s")
     context = cache.context(config.model)
+    if (run.path / original.ASSETS).is_file():
+        context = original.with_assets(context, files.load_npz(run.path / original.ASSETS), config.model.uv_resolution)
     with run.checkpoints() as checkpoints:
         if checkpoints.latest_step() is None:
             raise ValueError(f"{run.path} holds no checkpoint yet: its training has not reached its first one; "

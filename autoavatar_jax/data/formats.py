@@ -620,15 +620,20 @@ def _name_gender(filename: str) -> str | None:
 
 
 def body_model_paths(root, gender=None) -> BodyModelPaths:
-    """Finds ROOT/SMPL/<name>.npz (as written by body.io.save_body_model) or an official SMPL
+    """The body model and UV template of a data root: `smpl_folder_paths` of ROOT/SMPL."""
+    return smpl_folder_paths(os.path.join(os.fspath(root), SMPL_DIR), gender)
+
+
+def smpl_folder_paths(folder, gender=None) -> BodyModelPaths:
+    """Finds FOLDER/<name>.npz (as written by body.io.save_body_model) or an official SMPL
     pickle (basicmodel_m_lbs_10_207_0_v1.0.0.pkl, SMPL_MALE.pkl, ...) and the UV template
-    ROOT/SMPL/<name>.obj.
+    FOLDER/<name>.obj.
 
     With several model files, `gender` ('male'/'m', 'female'/'f', 'neutral') picks the one whose
     name says that gender, and .npz wins over .pkl; the OBJ with the model's name wins over other
     OBJs. Raises FileNotFoundError listing what was looked for, ValueError when still ambiguous.
     """
-    folder = os.path.join(os.fspath(root), SMPL_DIR)
+    folder = os.fspath(folder)
     looked_for = (
         f"{folder}/<name>.npz (save_body_model) or an SMPL pickle such as "
         "basicmodel_m_lbs_10_207_0_v1.0.0.pkl / SMPL_MALE.pkl, and a UV template <name>.obj"

@@ -27,6 +27,7 @@ from autoavatar_jax.body.observers import extremity_mask, farthest_point_observe
 from autoavatar_jax.body.uv import UVLayout, from_uv, rasterize, to_uv
 from autoavatar_jax.model import additions as A
 from autoavatar_jax.model import features as F
+from autoavatar_jax.model import original
 from autoavatar_jax.model.additions import Additions
 from autoavatar_jax.model.decoder import init_decoder
 from autoavatar_jax.model.frame import (
@@ -58,7 +59,9 @@ class ModelConfig:
     poses for pose_tcn; the height range and the tolerance (m) and iteration cap of
     re-encoding predicted surfaces. additions: the additions to the paper that are on
     (`model.additions.Additions`, also accepted as a dict of its fields); None is the paper's
-    model exactly."""
+    model exactly. official_conventions: the original implementation's UV raster, sampling,
+    quaternion, hold, feet rule and re-encoding (`model.original`), for the authors'
+    checkpoint; off, this project's."""
 
     method: str = "ours"
     uv_resolution: int = 256
@@ -75,6 +78,7 @@ class ModelConfig:
     height_atol: float = 1e-5
     height_max_steps: int = 4
     additions: Additions | None = None
+    official_conventions: bool = False
 
     def __post_init__(self):
         if isinstance(self.additions, dict):
@@ -91,6 +95,9 @@ class ModelConfig:
             )
         if self.history < 2:
             raise ValueError(f"history must be at least 2 frames, got {self.history}")
+        if self.official_conventions and self.additions is not None:
+            raise ValueError("model.official_conventions reproduce the original's paper model: set "
+                             "model.additions=none with them")
 
     @property
     def uses_heights(self) -> bool:
@@ -137,9 +144,10 @@ def build_context(body: BodyModel, layout: UVLayout, config: ModelConfig, observ
         )
     if observers is None:
         observers = farthest_point_observers(np.asarray(body.v_template))
+    raster = (original.raster if config.official_conventions else rasterize)(layout, config.uv_resolution)
     context = BodyContext(
         body=body,
-        raster=rasterize(layout, config.uv_resolution),
+        raster=raster,
         observers=jnp.asarray(observers, jnp.int32),
         association=jnp.asarray(joint_association(body.parents)),
         extremity=jnp.asarray(extremity_mask(np.asarray(body.lbs_weights))),
@@ -183,12 +191,11 @@ class AutoAvatar(nn.Module):
         self.decoder = self.param("decoder", init_decoder, c.feature_channels, c.decoder_hidden,
                                   A.decoder_starts_at_zero(c))
 
-    def features(self, context: BodyContext, heights, poses):
-        """Per-vertex dynamic features Z (N, config.feature_width) of the next frame (Sec. 3.3
-        of the paper): the localised pose L(p_{t+1}), for 'ours' and pose_dpose the localised
-        pose derivatives L(p_k p_{k-1}^-1) of the window, each compressed by a 1x1 conv net,
-        for 'ours' the height features of the history, stacked as UV maps -> the UNet -> the
-        vertices. The additions, when on, finish them (`additions.finish_features`).
+    def uv_features(self, context: BodyContext, heights, poses):
+        """The UNet's dynamic feature map (S,S,config.unet_output_channels) of the next frame
+        (Sec. 3.3 of the paper): the localised pose L(p_{t+1}), for 'ours' and pose_dpose the
+        localised pose derivatives L(p_k p_{k-1}^-1) of the window, each compressed by a 1x1
+        conv net, for 'ours' the height features of the history, stacked as UV maps -> the UNet.
 
         heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
         poses (config.pose_frames,75), the last one being the frame to predict.
@@ -197,19 +204,24 @@ class AutoAvatar(nn.Module):
         raster, weights, association = context.raster, context.body.lbs_weights, context.association
         if poses.shape[0] != c.pose_frames:
             raise ValueError(f"{c.method} reads {c.pose_frames} poses per prediction, got {poses.shape[0]}")
+        quaternions = original.quaternions if c.official_conventions else F.quaternions
         if c.method == "pose_tcn":
-            localized = F.pose_features(poses, weights, association)
-            maps = to_uv(raster, self.tcn(jnp.moveaxis(localized, 0, 1)))
-        else:
-            maps = [self.pose_compressor(to_uv(raster, F.pose_features(poses[-1], weights, association)))]
-            if c.reads_derivatives:
-                derivatives = F.derivative_features(poses[:-1], poses[1:], weights, association,
-                                                    A.derivative_scale(c))
-                maps += list(self.derivative_compressor(to_uv(raster, derivatives)))
-            if c.uses_heights:
-                maps.insert(0, to_uv(raster, F.height_features(heights)))
-            maps = jnp.concatenate(maps, axis=-1)
-        features = from_uv(raster, self.unet(maps))
+            localized = F.localize(quaternions(poses), weights, association)
+            return self.unet(to_uv(raster, self.tcn(jnp.moveaxis(localized, 0, 1))))
+        maps = [self.pose_compressor(to_uv(raster, F.localize(quaternions(poses[-1]), weights, association)))]
+        if c.reads_derivatives:
+            derivatives = F.derivative_features(poses[:-1], poses[1:], weights, association, A.derivative_scale(c))
+            maps += list(self.derivative_compressor(to_uv(raster, derivatives)))
+        if c.uses_heights:
+            maps.insert(0, to_uv(raster, F.height_features(heights)))
+        return self.unet(jnp.concatenate(maps, axis=-1))
+
+    def features(self, context: BodyContext, heights, poses):
+        """Per-vertex dynamic features Z (N, config.feature_width) of the next frame: the
+        `uv_features` map read at the vertices. The additions, when on, finish them
+        (`additions.finish_features`). heights (T,N), poses (config.pose_frames,75)."""
+        c = self.config
+        features = from_uv(context.raster, self.uv_features(context, heights, poses))
         if c.additions is None:
             return features
         return A.finish_features(c, context, features, heights)

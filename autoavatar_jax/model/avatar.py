@@ -11,12 +11,15 @@ stage 2, evaluation (`jax.vmap` over starts) and animation all call it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from autoavatar_jax.body.uv import from_uv
 from autoavatar_jax.model import additions as A
+from autoavatar_jax.model import original
 from autoavatar_jax.model.autoavatar import AutoAvatar, ModelConfig
 from autoavatar_jax.model.decoder import (
     decode_projected,
@@ -57,23 +60,43 @@ class Avatar:
 
     def frame(self, heights, poses, reference=None, hold=True) -> Frame:
         """The Frame predicted from heights (T,N) and poses (config.pose_frames,75); with
-        reference (M,C'), an earlier frame's observer features, head, hands and feet keep
-        those where hold (a bool, traced or not) is true: the paper's inference setting."""
-        frame = posed_frame(self.context, poses[-1], self.features(heights, poses))
+        reference (M,C'), an earlier frame's `held_part`, head, hands and feet keep that
+        frame's features where hold (a bool, traced or not) is true: the paper's inference
+        setting (with the original's conventions, held in UV space)."""
+        if not self.config.official_conventions:
+            frame = posed_frame(self.context, poses[-1], self.features(heights, poses))
+            if reference is None:
+                return frame
+            held = freeze_extremities(frame.features, reference, self.context.extremity[self.context.observers])
+            return dataclasses.replace(frame, features=jnp.where(hold, held, frame.features))
+        context = self.context
+        uv_map = self.net.apply(self.params, context, heights, poses, method=AutoAvatar.uv_features)
+        frame = posed_frame(context, poses[-1], from_uv(context.raster, uv_map))
+        extremities = original.extremity_part(context.raster, uv_map, context.extremity)[context.observers]
+        frame = dataclasses.replace(frame, extremities=extremities)
         if reference is None:
             return frame
-        mask = self.context.extremity[self.context.observers]
-        held = freeze_extremities(frame.features, reference, mask)
+        held = frame.features - extremities + reference
         return dataclasses.replace(frame, features=jnp.where(hold, held, frame.features))
 
-    def sdf(self, frame: Frame, points):
+    def held_part(self, frame: Frame):
+        """What later frames hold of this one (`frame`'s reference): its observer features
+        (M,C'), or with the original's conventions their head/hands/feet part."""
+        return frame.extremities if self.config.official_conventions else frame.features
+
+    def sdf(self, frame: Frame, points, evaluation: bool = False):
         """The SDF (P,) of a frame at world points (P,3) (Sec. 3.3 of the paper): the k nearest
         observers of each point in the root frame, their (distance, cosine) and features,
-        through the decoder; the additions, when on, finish it (`additions.finish_sdf`)."""
+        through the decoder; the additions, when on, finish it (`additions.finish_sdf`).
+        evaluation: with the original's conventions, apply its feet rule (`original.feet_rule`),
+        as it does at evaluation only."""
         indices = frame_neighbours(frame, points, self.config.neighbours)
         distance, cosine = frame_geometry(frame, points, indices)
         weights = decoder_weights(self.params["params"]["decoder"])
         sdf = decode_projected(weights, project_features(weights, frame.features)[indices], distance, cosine)
+        if evaluation and self.config.official_conventions:
+            feet = original.feet_weights(self.context.body.lbs_weights)[self.context.observers]
+            return original.feet_rule(sdf, distance, cosine, feet[indices[:, 0]])
         if self.config.additions is None:
             return sdf
         return A.finish_sdf(self.config, sdf, distance, cosine, frame.features, indices)
@@ -93,11 +116,14 @@ class Avatar:
         (gradient,) = geometry_pullback((d_distance, d_cosine))
         return sdf, gradient
 
-    def encode(self, frame: Frame, guess=None, guess_half_width: float = 0.0):
+    def encode(self, frame: Frame, guess=None, guess_half_width: float = 0.0, evaluation: bool = False):
         """The frame's surface as signed heights (N,) along its own posed body's normals;
-        guess (N,) and guess_half_width as for `encode_heights`."""
-        return encode_heights(lambda points: self.sdf(frame, points), frame.vertices, frame.normals, self.config,
-                              guess, guess_half_width)
+        guess (N,) and guess_half_width as for `encode_heights`; evaluation as for `sdf`. With
+        the original's conventions, its re-encoding (`original.encode_heights`; no guess)."""
+        sdf = functools.partial(self.sdf, frame, evaluation=evaluation)
+        if self.config.official_conventions:
+            return original.encode_heights(sdf, frame.vertices, frame.normals, self.config.h_min, self.config.h_max)
+        return encode_heights(sdf, frame.vertices, frame.normals, self.config, guess, guess_half_width)
 
     def heights_of(self, sdf, pose):
         """Any surface sdf ((P,3) -> (P,)) as this avatar's signed heights (N,) along its body
@@ -108,13 +134,14 @@ class Avatar:
     def step(self, heights, poses, reference=None, hold=True, warm_bracket: float = 0.0):
         """One autoregressive step: (the predicted Frame, the next history (T,N)), which drops
         the oldest heights and appends the prediction re-encoded; reference and hold as for
-        `frame`. Methods that read no heights pass the history on unchanged. warm_bracket > 0
-        (metres) re-encodes near the latest heights of the history first
-        (`heights.bracket_near_guess`)."""
+        `frame`, a reference marking an evaluation (`sdf`'s evaluation). Methods that read no
+        heights pass the history on unchanged. warm_bracket > 0 (metres) re-encodes near the
+        latest heights of the history first (`heights.bracket_near_guess`)."""
         frame = self.frame(heights, poses, reference, hold)
         if not self.config.uses_heights:
             return frame, heights
-        return frame, shift_history(heights, self.encode(frame, heights[-1], warm_bracket))
+        latest = self.encode(frame, heights[-1], warm_bracket, evaluation=reference is not None)
+        return frame, shift_history(heights, latest)
 
 
 def shift_history(heights, latest):
@@ -162,7 +189,7 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
         frame, next_heights = avatar.step(heights, window, reference, hold=r > 0, warm_bracket=warm_bracket)
         if hold_extremities:
             # The first step holds nothing and becomes the reference of the later ones.
-            reference = jnp.where(r == 0, frame.features, reference)
+            reference = jnp.where(r == 0, avatar.held_part(frame), reference)
         latest = next_heights[-1] if avatar.config.uses_heights else jnp.zeros_like(next_heights[-1])
         outputs = (latest, frame if keep_frames else None, None if observe is None else observe(frame, r))
         return (next_heights, reference), outputs

@@ -44,8 +44,10 @@ class Frame:
     the observers' features (M,C') (`AutoAvatar.features` gathered at the observers), their
     positions (M,3) and unit normals (M,3) in the posed root frame, the pose's world joint
     frames (J,4,4), and the posed body's vertices (N,3) and unit normals (N,3) in the world,
-    along which the frame's surface is re-encoded as heights. Any leading axes (steps, starts)
-    are the caller's; `frame_sdf` reads one frame."""
+    along which the frame's surface is re-encoded as heights. With the original's conventions,
+    extremities (M,C'): the part of the observers' features read from head, hands and feet
+    in UV space (`original.extremity_part`), which later frames hold; otherwise None. Any
+    leading axes (steps, starts) are the caller's; `frame_sdf` reads one frame."""
 
     features: jax.Array
     observers: jax.Array
@@ -53,6 +55,7 @@ class Frame:
     joint_frames: jax.Array
     vertices: jax.Array
     normals: jax.Array
+    extremities: jax.Array | None = None
 
 
 def posed_body(context: BodyContext, pose):
