@@ -46,7 +46,7 @@ from autoavatar_jax.configs import (
     stale,
 )
 from autoavatar_jax.data import formats
-from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.data.cache import MANIFEST, Cache
 from autoavatar_jax.data.prepare import prepare_cache
 from autoavatar_jax.data.synthetic4d import SUBJECT as SYNTHETIC_SUBJECT
 from autoavatar_jax.data.synthetic4d import generate_subject
@@ -277,7 +277,9 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     started = time.perf_counter()
     cache_dir = out / f"cache-{config.preset}"
     print(f"[2/{NUM_STAGES}] preprocessing into {cache_dir}", flush=True)
-    prepare_cache(data_root, subject, cache_dir, config, show_progress=show)
+    # A cache still here is current: the staleness check above removed it otherwise.
+    if not (cache_dir / MANIFEST).is_file():
+        prepare_cache(data_root, subject, cache_dir, config, show_progress=show)
     cache = Cache(cache_dir)
     frames = sum(s["frames"] for s in cache.sequences.values())
     print(f"      {len(cache.sequences)} sequences, {frames} frames")
