@@ -466,8 +466,15 @@ def stale(recorded: dict, wanted: dict, sections, ignore=()) -> list[str]:
     """Why an artefact made from the inputs `recorded` is not the one `wanted` asks for: 'path:
     old there, new now' for every leaf of the two JSON records (nested dicts) under one of
     `sections` (dotted paths such as 'config.data' or 'config.model.h_min') and not under
-    `ignore` in which they differ, sorted by path; [] when the artefact is current. The one
-    staleness rule of every artefact: data root, cache, run, evaluation."""
+    `ignore` in which they differ, sorted by path; [] when the artefact is current. A
+    configuration field that a record lacks, one added since it was written, counts at its
+    default. The one staleness rule of every artefact: data root, cache, run, evaluation."""
     old, new = _flat(recorded), _flat(wanted)
-    return [f"{path}: {old.get(path)!r} there, {new.get(path)!r} now" for path in sorted(set(old) | set(new))
-            if _under(path, sections) and not _under(path, ignore) and old.get(path) != new.get(path)]
+    defaults = _flat(ExperimentConfig(preset="paper", **{name: cls() for name, cls in SECTIONS.items()}).to_json())
+
+    def recorded_value(path):
+        field = path.removeprefix("config.")
+        return old[path] if path in old else defaults.get(field)
+
+    return [f"{path}: {recorded_value(path)!r} there, {new.get(path)!r} now" for path in sorted(set(old) | set(new))
+            if _under(path, sections) and not _under(path, ignore) and recorded_value(path) != new.get(path)]

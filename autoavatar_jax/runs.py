@@ -29,9 +29,11 @@ import orbax.checkpoint as ocp
 from autoavatar_jax import files
 from autoavatar_jax.configs import TRAINED_SECTIONS, ExperimentConfig, TrainConfig, config_from_json, stale
 from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.data.pipeline import split_frames
 from autoavatar_jax.model import original
 from autoavatar_jax.model.autoavatar import AutoAvatar, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar
+from autoavatar_jax.model.latent import EMBEDDING_INIT_STD
 from autoavatar_jax.sharding import is_main_process
 
 CONFIG = "config.json"
@@ -68,7 +70,7 @@ def fresh_at_stage_2(optimizer: optax.GradientTransformation, opt_state, params,
 
 
 def _init_params(key, context: BodyContext, config: ModelConfig):
-    heights = jnp.zeros((config.history, context.body.num_vertices))
+    heights = jnp.zeros(config.history_shape(context.body.num_vertices))
     poses = jnp.zeros((config.pose_frames, 75))
     return AutoAvatar(config).init(key, context, heights, poses)
 
@@ -85,10 +87,18 @@ def init_optimizer_state(params, config: TrainConfig):
     return make_optimizer(config).init(params)
 
 
-def init_state(config: ExperimentConfig, context: BodyContext) -> TrainState:
-    """Fresh parameters (seeded by config.train.seed) and optimiser state."""
+def init_state(config: ExperimentConfig, context: BodyContext, frames: int = 0) -> TrainState:
+    """Fresh parameters (seeded by config.train.seed) and optimiser state; the latent methods
+    also embed `frames` training frames (`pipeline.split_frames`), drawn N(0, 0.01^2) as
+    DeepSDF's codes."""
     init_key, stream = jax.random.split(jax.random.key(config.train.seed))
     params = init_params(init_key, context, config.model)
+    if config.model.uses_latents:
+        if frames < 1:
+            raise ValueError(f"{config.model.method} embeds each training frame: init_state needs their number")
+        table_key = jax.random.fold_in(init_key, 1)
+        shape = (frames, *config.model.embedding_shape)
+        params = {**params, "embeddings": EMBEDDING_INIT_STD * jax.random.normal(table_key, shape)}
     return TrainState(
         params=params,
         opt_state=init_optimizer_state(params, config.train),
@@ -338,7 +348,8 @@ def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, Experi
             raise ValueError(f"{run.path} holds no checkpoint yet: its training has not reached its first one; "
                              "continue it with --resume")
         # Only shapes are needed to restore into: no initialisation is compiled.
-        state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, context)))
+        frames = split_frames(cache, "train", config.model.pose_frames) if config.model.uses_latents else 0
+        state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, context, frames)))
     if finished and int(state.step) != config.train.total_steps:
         raise ValueError(f"{run.path} holds no finished training: its newest checkpoint that restores is at step "
                          f"{int(state.step)} of {config.train.total_steps}; continue it with --resume")

@@ -36,10 +36,18 @@ from tqdm import tqdm
 from autoavatar_jax import files
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, add_config_arguments, config_from_arguments
 from autoavatar_jax.data.cache import Cache
-from autoavatar_jax.data.pipeline import DeviceCache, PointCounts, load_device_cache, sample_window, with_rollout
+from autoavatar_jax.data.pipeline import (
+    DeviceCache,
+    PointCounts,
+    load_device_cache,
+    sample_frame,
+    sample_window,
+    with_rollout,
+)
 from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.model.autoavatar import METHODS, BodyContext, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, rollout
+from autoavatar_jax.model.latent import EMBEDDING_REGULARISATION
 from autoavatar_jax.model.losses import LossWeights, igr_loss
 from autoavatar_jax.runs import MetricsLog, RunDir, TrainState, fresh_at_stage_2, init_state, make_optimizer, run_record
 from autoavatar_jax.sharding import BATCH_AXIS, check_batch, data_mesh, is_main_process, replicate
@@ -96,6 +104,26 @@ def window_loss(params, context: BodyContext, window, model: ModelConfig, train:
     return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 
 
+def latent_window_loss(params, context: BodyContext, window, model: ModelConfig, train: TrainConfig, stage: int):
+    """The latent methods' loss of one window; (loss, terms). Stage 1 auto-decodes (Sec. 4 of
+    the paper, after DeepSDF): the IGR loss of the frame decoded from its own embedding, plus
+    EMBEDDING_REGULARISATION |l|^2. Stage 2 trains the predictor alone: the squared error of
+    the embedding it predicts from the window's T embeddings and poses against the next one's
+    (the embeddings, UNet and decoder held)."""
+    avatar = Avatar(params, context, model)
+    table = params["embeddings"]
+    if stage == 1:
+        embedding = table[window.start]
+        poses = jnp.broadcast_to(window.poses[-1], (model.pose_frames, window.poses.shape[-1]))
+        loss, terms = _frame_loss(avatar, window, train.loss_weights, avatar.embedding_frame(embedding, poses), 0)
+        regularisation = EMBEDDING_REGULARISATION * jnp.sum(embedding**2)
+        return loss + regularisation, {**terms, "embedding_regularisation": regularisation}
+    embeddings = jax.lax.stop_gradient(jax.lax.dynamic_slice_in_dim(table, window.start, model.history + 1))
+    predicted = avatar.predict(embeddings[:-1], window.poses)
+    error = jnp.mean((predicted - embeddings[-1]) ** 2)
+    return error, {"embedding_mse": error}
+
+
 def _bookkeeping_free(config: ExperimentConfig):
     """What the update computes: the model and the training fields that enter it. Runs that
     differ only in their length after the stage switch, logging, checkpointing, seed, data or
@@ -117,11 +145,13 @@ def _update(state: TrainState, cache: DeviceCache, context: BodyContext, model: 
         # Each device draws and differentiates its own windows; the mean over the batch, and so
         # the gradient, is then reduced across devices by XLA.
         window_keys = jax.lax.with_sharding_constraint(window_keys, batch_sharding)
-    windows = jax.vmap(sample_window, in_axes=(0, None, None))(window_keys, cache, counts)
+    sample = sample_frame if model.uses_latents and stage == 1 else sample_window
+    windows = jax.vmap(sample, in_axes=(0, None, None))(window_keys, cache, counts)
+    loss_of, last = (latent_window_loss, stage) if model.uses_latents else (window_loss, steps)
 
     def batch_loss(params):
-        losses, terms = jax.vmap(window_loss, in_axes=(None, None, 0, None, None, None))(
-            params, context, windows, model, train, steps)
+        losses, terms = jax.vmap(loss_of, in_axes=(None, None, 0, None, None, None))(
+            params, context, windows, model, train, last)
         return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 
     (loss, terms), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params)
@@ -179,7 +209,13 @@ def load_training_data(cache, config: ExperimentConfig) -> TrainingData:
     cache = cache if isinstance(cache, Cache) else Cache(cache)
     context = cache.context(config.model)
     stage1 = load_device_cache(cache, "train", history=config.model.pose_frames - 1, rollout=1)
-    return TrainingData(cache, context, {1: stage1, 2: with_rollout(stage1, config.train.rollout)})
+    return TrainingData(cache, context, {1: stage1, 2: with_rollout(stage1, stage2_rollout(config))})
+
+
+def stage2_rollout(config: ExperimentConfig) -> int:
+    """Stage 2's rollout length: train.rollout, or 1 for the latent methods, whose stage 2
+    trains the predictor one step at a time."""
+    return 1 if config.model.uses_latents else config.train.rollout
 
 
 def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_progress: bool = True,
@@ -197,10 +233,10 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
     mesh = data_mesh(devices)
     check_batch(config.train.batch, mesh)
     data = load_training_data(cache, config) if data is None else data
-    if (data.stages[1].history, data.stages[2].rollout) != (config.model.pose_frames - 1, config.train.rollout):
+    if (data.stages[1].history, data.stages[2].rollout) != (config.model.pose_frames - 1, stage2_rollout(config)):
         raise ValueError(f"the training data holds windows of {data.stages[1].history} poses before and "
                          f"{data.stages[2].rollout} rollout steps, the configuration reads "
-                         f"{config.model.pose_frames - 1} and {config.train.rollout}: "
+                         f"{config.model.pose_frames - 1} and {stage2_rollout(config)}: "
                          "use load_training_data(cache, config)")
     run = RunDir(run_dir)
     # Processes of one distributed run share the directory; the first one owns it.
@@ -213,13 +249,14 @@ def _train_run(run: RunDir, config: ExperimentConfig, data: TrainingData, resume
                max_steps: int | None, show_progress: bool, tensorboard: bool | None) -> TrainState:
     run.start(run_record(config, data.cache), resume, extend)
     train_config = config.train
+    frames = data.stages[1].poses.shape[0]
     with run.checkpoints() as checkpoints:
         if resume and checkpoints.latest_step() is not None:
             # Restored into shapes only: no initialisation is compiled or run.
-            state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, data.context)),
+            state = checkpoints.restore(jax.eval_shape(lambda: init_state(config, data.context, frames)),
                                         drop_damaged=is_main_process())
         else:
-            state = init_state(config, data.context)
+            state = init_state(config, data.context, frames)
         run.rewind_metrics(int(state.step))
         steps = {stage: train_step(config, stage, mesh) for stage in (1, 2)}
         # Committing every input up front: jit keys its executables on whether arguments are

@@ -229,6 +229,12 @@ def load_device_cache(
     return _build(sequences, ranges, history, rollout, device, what)
 
 
+def split_frames(cache: Cache, split: str = "train", length: int = 4) -> int:
+    """How many frames the DeviceCache of a split with windows of `length` frames holds (its
+    ranges of at least that many frames): the latent methods embed each of them."""
+    return sum(stop - start for _, start, stop in cache.split(split) if stop - start >= length)
+
+
 def source_frame(cache: DeviceCache, index: int) -> tuple[str, int]:
     """(sequence, frame within the sequence) of global frame `index` of the cache (host side,
     e.g. for a Window's `start`)."""
@@ -263,6 +269,38 @@ def sample_window(key, cache: DeviceCache, counts: PointCounts) -> Window:
     surface points + N(0, counts.sigma) per coordinate, clipped to the box; uniform points are
     uniform in the box.
     """
+    _check_pool(cache, counts)
+    history, rollout = cache.history, cache.rollout
+    k_start, *k_points = jax.random.split(key, 5)
+    choice = jax.random.randint(k_start, (), 0, cache.window_starts.shape[0])
+    start = cache.window_starts[choice]
+    return Window(
+        poses=jax.lax.dynamic_slice_in_dim(cache.poses, start, cache.window_length),
+        heights=jax.lax.dynamic_slice_in_dim(cache.heights, start, history),
+        target_heights=jax.lax.dynamic_slice_in_dim(cache.heights, start + history, rollout),
+        **_target_points(k_points, cache, start + history + jnp.arange(rollout), counts),
+        start=start,
+    )
+
+
+def sample_frame(key, cache: DeviceCache, counts: PointCounts) -> Window:
+    """One frame drawn uniformly from all of the cache's, as a Window of one target and no
+    history (poses (1,D), heights (0,N)); start is the frame's global index. What the latent
+    methods' auto-decoding trains on: every frame's embedding is fitted, the first of each
+    range too."""
+    _check_pool(cache, counts)
+    k_frame, *k_points = jax.random.split(key, 5)
+    frame = jax.random.randint(k_frame, (), 0, cache.poses.shape[0])
+    return Window(
+        poses=cache.poses[frame][None],
+        heights=jnp.zeros((0, cache.heights.shape[1]), cache.heights.dtype),
+        target_heights=cache.heights[frame][None],
+        **_target_points(k_points, cache, frame[None], counts),
+        start=frame,
+    )
+
+
+def _check_pool(cache: DeviceCache, counts: PointCounts) -> None:
     pool = cache.points.shape[1]
     for name in ("surface", "perturbed"):
         if getattr(counts, name) > pool:
@@ -271,39 +309,25 @@ def sample_window(key, cache: DeviceCache, counts: PointCounts) -> Window:
                 "the cache's pools (subsets are drawn without replacement); prepare the cache "
                 "with more points (data.points, --points) or use smaller counts"
             )
-    history, rollout = cache.history, cache.rollout
-    k_start, k_surface, k_base, k_noise, k_uniform = jax.random.split(key, 5)
 
-    choice = jax.random.randint(k_start, (), 0, cache.window_starts.shape[0])
-    start = cache.window_starts[choice]
-    poses = jax.lax.dynamic_slice_in_dim(cache.poses, start, cache.window_length)
-    heights = jax.lax.dynamic_slice_in_dim(cache.heights, start, history)
-    target_heights = jax.lax.dynamic_slice_in_dim(cache.heights, start + history, rollout)
 
-    targets = (start + history + jnp.arange(rollout))[:, None]
-    frame_pool = cache.points[targets[:, 0]]
+def _target_points(keys, cache: DeviceCache, targets, counts: PointCounts) -> dict:
+    """The point sets of target frames (R,) (global indices) from 4 keys, as `sample_window`
+    describes: the Window fields surface_points ... box_max."""
+    pool, rollout = cache.points.shape[1], targets.shape[0]
+    k_surface, k_base, k_noise, k_uniform = keys
+    frame_pool = cache.points[targets]
     box_min = frame_pool.min(axis=1) - counts.margin
     box_max = frame_pool.max(axis=1) + counts.margin
-
     surface = _subsets(k_surface, rollout, pool, counts.surface)
     base = _subsets(k_base, rollout, pool, counts.perturbed)
     noise = counts.sigma * jax.random.normal(k_noise, (rollout, counts.perturbed, 3))
-    perturbed = jnp.clip(cache.points[targets, base] + noise, box_min[:, None], box_max[:, None])
+    perturbed = jnp.clip(cache.points[targets[:, None], base] + noise, box_min[:, None], box_max[:, None])
     unit = jax.random.uniform(k_uniform, (rollout, counts.uniform, 3))
-    uniform = box_min[:, None] + unit * (box_max - box_min)[:, None]
-
-    return Window(
-        poses=poses,
-        heights=heights,
-        target_heights=target_heights,
-        surface_points=cache.points[targets, surface],
-        surface_normals=cache.normals[targets, surface],
-        perturbed_points=perturbed,
-        uniform_points=uniform,
-        box_min=box_min,
-        box_max=box_max,
-        start=start,
-    )
+    rows = targets[:, None]
+    return dict(surface_points=cache.points[rows, surface], surface_normals=cache.normals[rows, surface],
+                perturbed_points=perturbed, uniform_points=box_min[:, None] + unit * (box_max - box_min)[:, None],
+                box_min=box_min, box_max=box_max)
 
 
 @jax.jit(static_argnames="batch_size")

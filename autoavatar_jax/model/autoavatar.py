@@ -7,6 +7,9 @@ non-autoregressive baselines, so all four share every line of code:
   pose        L(p_{t+1}) only
   pose_dpose  L(p_{t+1}) + T L(dp), no heights
   pose_tcn    a temporal conv net over the last 16 localised poses -> 64 channels
+  g_embed     a per-frame global embedding (repeated over the UV map) + L(p_{t+1}), the
+              embedding predicted from the 3 previous ones by an MLP (`model.latent`)
+  l_embed     the same with a local embedding (S/4, S/4, 16), predicted by a second UNet
 
 The additions to the paper (`ModelConfig.additions`) live in `model.additions`, called through
 one seam; with none the model is the paper's. Constant body data (skinning, UV tables,
@@ -27,7 +30,7 @@ from autoavatar_jax.body.observers import extremity_mask, farthest_point_observe
 from autoavatar_jax.body.uv import UVLayout, from_uv, rasterize, to_uv
 from autoavatar_jax.model import additions as A
 from autoavatar_jax.model import features as F
-from autoavatar_jax.model import original
+from autoavatar_jax.model import latent, original
 from autoavatar_jax.model.additions import Additions
 from autoavatar_jax.model.decoder import init_decoder
 from autoavatar_jax.model.frame import (
@@ -48,16 +51,18 @@ __all__ = ["METHODS", "PAPER_NAMES", "Additions", "AutoAvatar", "BodyContext", "
            "build_context", "encode_heights", "frame_geometry", "frame_neighbours", "frame_sdf",
            "freeze_extremities", "posed_body", "posed_frame"]
 
-METHODS = ("ours", "pose", "pose_dpose", "pose_tcn")
-PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN"}
+METHODS = ("ours", "pose", "pose_dpose", "pose_tcn", *latent.LATENT_METHODS)
+PAPER_NAMES = {"ours": "Ours", "pose": "Pose", "pose_dpose": "Pose+dPose", "pose_tcn": "PoseTCN",
+               "g_embed": "G-embed", "l_embed": "L-embed"}
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """The paper's model: method; uv_resolution S (divisible by 16); history T; feature
     channels C; k neighbours; the decoder's hidden width; compressed pose channels; tcn_window
-    poses for pose_tcn; the height range and the tolerance (m) and iteration cap of
-    re-encoding predicted surfaces. additions: the additions to the paper that are on
+    poses for pose_tcn; the embedding sizes of g_embed (E) and l_embed (channels, on a grid
+    of S/4); the height range and the tolerance (m) and iteration cap of re-encoding predicted
+    surfaces. additions: the additions to the paper that are on
     (`model.additions.Additions`, also accepted as a dict of its fields); None is the paper's
     model exactly. official_conventions: the original implementation's UV raster, sampling,
     quaternion, hold, feet rule and re-encoding (`model.original`), for the authors'
@@ -71,6 +76,8 @@ class ModelConfig:
     decoder_hidden: int = 128
     compressed_channels: int = 32
     tcn_window: int = 16
+    global_embedding: int = 512
+    local_embedding: int = 16
     h_min: float = -0.02
     h_max: float = 0.08
     # Re-encoding a prediction needs heights to a small fraction of a millimetre, not to
@@ -104,6 +111,25 @@ class ModelConfig:
         return self.method == "ours"
 
     @property
+    def uses_latents(self) -> bool:
+        """Whether the method carries learned embeddings from frame to frame (g_embed, l_embed)."""
+        return self.method in latent.LATENT_METHODS
+
+    @property
+    def autoregressive(self) -> bool:
+        """Whether each prediction reads the method's own earlier predictions."""
+        return self.uses_heights or self.uses_latents
+
+    @property
+    def embedding_shape(self) -> tuple[int, ...]:
+        """One frame's embedding for the latent methods: (E,) or (S/4, S/4, c)."""
+        return latent.embedding_shape(self.method, self.uv_resolution, self.global_embedding, self.local_embedding)
+
+    def history_shape(self, num_vertices: int) -> tuple[int, ...]:
+        """What a prediction reads of the past: T heights (T,N), or T embeddings (T,*E)."""
+        return (self.history, *self.embedding_shape) if self.uses_latents else (self.history, num_vertices)
+
+    @property
     def reads_derivatives(self) -> bool:
         return self.method in ("ours", "pose_dpose")
 
@@ -121,6 +147,8 @@ class ModelConfig:
             "pose": c,
             "pose_dpose": c * (self.history + 1),
             "pose_tcn": self.feature_channels,
+            "g_embed": self.global_embedding + c,
+            "l_embed": self.local_embedding + c,
         }[self.method]
 
     @property
@@ -190,6 +218,10 @@ class AutoAvatar(nn.Module):
         self.unet = UNet(c.unet_input_channels, c.unet_output_channels)
         self.decoder = self.param("decoder", init_decoder, c.feature_channels, c.decoder_hidden,
                                   A.decoder_starts_at_zero(c))
+        if c.method == "g_embed":
+            self.predictor = latent.GlobalPredictor(c.global_embedding)
+        elif c.method == "l_embed":
+            self.predictor = latent.LocalPredictor(c.local_embedding, c.compressed_channels)
 
     def uv_features(self, context: BodyContext, heights, poses):
         """The UNet's dynamic feature map (S,S,config.unet_output_channels) of the next frame
@@ -197,8 +229,10 @@ class AutoAvatar(nn.Module):
         localised pose derivatives L(p_k p_{k-1}^-1) of the window, each compressed by a 1x1
         conv net, for 'ours' the height features of the history, stacked as UV maps -> the UNet.
 
-        heights (T,N) signed heights of the last T frames (ignored unless method 'ours');
-        poses (config.pose_frames,75), the last one being the frame to predict.
+        heights (T,N) signed heights of the last T frames (ignored unless method 'ours'); for
+        the latent methods, the predicted frame's own embedding (*config.embedding_shape)
+        and L(p_{t+1}) instead; poses (config.pose_frames,75), the last one being the frame to
+        predict.
         """
         c = self.config
         raster, weights, association = context.raster, context.body.lbs_weights, context.association
@@ -209,6 +243,8 @@ class AutoAvatar(nn.Module):
             localized = F.localize(quaternions(poses), weights, association)
             return self.unet(to_uv(raster, self.tcn(jnp.moveaxis(localized, 0, 1))))
         maps = [self.pose_compressor(to_uv(raster, F.localize(quaternions(poses[-1]), weights, association)))]
+        if c.uses_latents:
+            maps.insert(0, latent.embedding_map(heights, c.uv_resolution))
         if c.reads_derivatives:
             derivatives = F.derivative_features(poses[:-1], poses[1:], weights, association, A.derivative_scale(c))
             maps += list(self.derivative_compressor(to_uv(raster, derivatives)))
@@ -226,6 +262,19 @@ class AutoAvatar(nn.Module):
             return features
         return A.finish_features(c, context, features, heights)
 
+    def predict(self, context: BodyContext, history, poses):
+        """The latent methods' next embedding (*config.embedding_shape) from the T previous
+        ones, history (T,*E), and poses (T+1,75) (Sec. 4 of the paper, G-embed and L-embed)."""
+        if self.config.method == "g_embed":
+            return self.predictor(history, poses)
+        weights, association = context.body.lbs_weights, context.association
+        pose_map = to_uv(context.raster, F.pose_features(poses[-1], weights, association))
+        derivative_maps = to_uv(context.raster, F.derivative_features(poses[:-1], poses[1:], weights, association))
+        return self.predictor(pose_map, derivative_maps, history)
+
     def __call__(self, context: BodyContext, heights, poses):
-        """Initialisation entry (`features`): every parameter, the decoder's included, is made."""
+        """Initialisation entry (`features`, after `predict` for the latent methods): every
+        parameter, the decoder's included, is made."""
+        if self.config.uses_latents:
+            heights = self.predict(context, heights, poses)
         return self.features(context, heights, poses)

@@ -42,7 +42,8 @@ from autoavatar_jax.model.frame import (
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Avatar:
-    """params, the `AutoAvatar` variables; context, the body's constants; config static."""
+    """params, the `AutoAvatar` variables, and for the latent methods the training frames'
+    embeddings (F,*E) under 'embeddings'; context, the body's constants; config static."""
 
     params: dict
     context: BodyContext
@@ -52,17 +53,38 @@ class Avatar:
     def net(self) -> AutoAvatar:
         return AutoAvatar(self.config)
 
+    @property
+    def variables(self) -> dict:
+        """The network's variables, without the training frames' embeddings."""
+        return {"params": self.params["params"]}
+
     def features(self, heights, poses):
         """Per-vertex features (N, config.feature_width) of the frame predicted from heights
         (T,N) and poses (config.pose_frames,75), the last being the predicted frame's
         (`AutoAvatar.features`)."""
-        return self.net.apply(self.params, self.context, heights, poses, method=AutoAvatar.features)
+        return self.net.apply(self.variables, self.context, heights, poses, method=AutoAvatar.features)
+
+    def predict(self, history, poses):
+        """The latent methods' next embedding (*E) from the T previous ones (T,*E) and poses
+        (T+1,75) (`AutoAvatar.predict`)."""
+        return self.net.apply(self.variables, self.context, history, poses, method=AutoAvatar.predict)
 
     def frame(self, heights, poses, reference=None, hold=True) -> Frame:
-        """The Frame predicted from heights (T,N) and poses (config.pose_frames,75); with
-        reference (M,C'), an earlier frame's `held_part`, head, hands and feet keep that
-        frame's features where hold (a bool, traced or not) is true: the paper's inference
-        setting (with the original's conventions, held in UV space)."""
+        """The Frame predicted from heights (T,N) (for the latent methods, embeddings (T,*E),
+        whose successor is predicted first) and poses (config.pose_frames,75); with reference
+        (M,C'), an earlier frame's `held_part`, head, hands and feet keep that frame's
+        features where hold (a bool, traced or not) is true: the paper's inference setting
+        (with the original's conventions, held in UV space)."""
+        if self.config.uses_latents:
+            return self.embedding_frame(self.predict(heights, poses), poses, reference, hold)
+        return self._frame(heights, poses, reference, hold)
+
+    def embedding_frame(self, embedding, poses, reference=None, hold=True) -> Frame:
+        """The latent methods' Frame of one embedding (*E) in the pose poses[-1]; reference
+        and hold as for `frame`."""
+        return self._frame(embedding, poses, reference, hold)
+
+    def _frame(self, heights, poses, reference, hold) -> Frame:
         if not self.config.official_conventions:
             frame = posed_frame(self.context, poses[-1], self.features(heights, poses))
             if reference is None:
@@ -70,7 +92,7 @@ class Avatar:
             held = freeze_extremities(frame.features, reference, self.context.extremity[self.context.observers])
             return dataclasses.replace(frame, features=jnp.where(hold, held, frame.features))
         context = self.context
-        uv_map = self.net.apply(self.params, context, heights, poses, method=AutoAvatar.uv_features)
+        uv_map = self.net.apply(self.variables, context, heights, poses, method=AutoAvatar.uv_features)
         frame = posed_frame(context, poses[-1], from_uv(context.raster, uv_map))
         extremities = original.extremity_part(context.raster, uv_map, context.extremity)[context.observers]
         frame = dataclasses.replace(frame, extremities=extremities)
@@ -132,11 +154,15 @@ class Avatar:
         return encode_heights(sdf, posed.vertices, normals, self.config)
 
     def step(self, heights, poses, reference=None, hold=True, warm_bracket: float = 0.0):
-        """One autoregressive step: (the predicted Frame, the next history (T,N)), which drops
-        the oldest heights and appends the prediction re-encoded; reference and hold as for
-        `frame`, a reference marking an evaluation (`sdf`'s evaluation). Methods that read no
-        heights pass the history on unchanged. warm_bracket > 0 (metres) re-encodes near the
+        """One autoregressive step: (the predicted Frame, the next history (T,N) or (T,*E)),
+        which drops the oldest heights and appends the prediction re-encoded; reference and hold as for
+        `frame`, a reference marking an evaluation (`sdf`'s evaluation). The latent methods
+        append their predicted embedding instead; methods that read no history pass it on
+        unchanged. warm_bracket > 0 (metres) re-encodes near the
         latest heights of the history first (`heights.bracket_near_guess`)."""
+        if self.config.uses_latents:
+            embedding = self.predict(heights, poses)
+            return self.embedding_frame(embedding, poses, reference, hold), shift_history(heights, embedding)
         frame = self.frame(heights, poses, reference, hold)
         if not self.config.uses_heights:
             return frame, heights
@@ -150,9 +176,10 @@ def shift_history(heights, latest):
 
 
 class Rollout(NamedTuple):
-    """K steps of one rollout: heights (K,N), each step's prediction re-encoded (zeros for
-    methods that read no heights); frames, a Frame whose leaves lead with K (None when not
-    kept); observed, what the `observe` callback returned per step, stacked (or None)."""
+    """K steps of one rollout: heights (K,N), each step's prediction re-encoded (for the latent
+    methods each step's predicted embedding (K,*E); zeros for methods that read no history);
+    frames, a Frame whose leaves lead with K (None when not kept); observed, what the
+    `observe` callback returned per step, stacked (or None)."""
 
     heights: jax.Array
     frames: Frame | None
@@ -166,11 +193,12 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
 
     poses (F-1+K,75): the F-1 poses before the first predicted frame (F = config.pose_frames),
     then the K predicted frames'; history (T,N) the heights of the T frames before the first
-    predicted one. hold_extremities keeps head, hands and feet at the first predicted frame's
-    features. observe(frame, r) -> pytree, called on every step's frame inside the scan (a
-    training loss); checkpoint rematerialises each step in the backward pass, so
-    differentiating the rollout (through each re-encoding's root find) keeps one step's memory.
-    warm_bracket > 0 (metres) brackets each re-encoding near the step's latest history first,
+    predicted one (their embeddings (T,*E) for the latent methods). hold_extremities keeps
+    head, hands and feet at the first predicted frame's features. observe(frame, r) ->
+    pytree, called on every step's frame inside the scan (a training loss); checkpoint
+    rematerialises each step in the backward pass, so differentiating the rollout (through
+    each re-encoding's root find) keeps one step's memory. warm_bracket > 0 (metres) brackets
+    each re-encoding near the step's latest history first,
     as evaluation does; training re-encodes with the full bracket.
     """
     frames = avatar.config.pose_frames
@@ -190,7 +218,7 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
         if hold_extremities:
             # The first step holds nothing and becomes the reference of the later ones.
             reference = jnp.where(r == 0, avatar.held_part(frame), reference)
-        latest = next_heights[-1] if avatar.config.uses_heights else jnp.zeros_like(next_heights[-1])
+        latest = next_heights[-1] if avatar.config.autoregressive else jnp.zeros_like(next_heights[-1])
         outputs = (latest, frame if keep_frames else None, None if observe is None else observe(frame, r))
         return (next_heights, reference), outputs
 
