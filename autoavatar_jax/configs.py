@@ -115,7 +115,10 @@ class EvaluationConfig:
     +- warm_bracket metres of the step before's heights first, on every line where that
     brackets a crossing (`heights.bracket_near_guess`); 0 brackets every line over the
     whole height range, as training and the original implementation do (the default is a
-    departure from the original for speed: `DEPARTURES_FROM_ORIGINAL`)."""
+    departure from the original for speed: `DEPARTURES_FROM_ORIGINAL`). The latent methods'
+    history embeddings are fitted to their scans (`model.fitting`) with embedding_steps Adam
+    steps at embedding_learning_rate per frame on embedding_points (surface, perturbed,
+    uniform) points."""
 
     mesh_resolution: int = 256
     start_resolution: int = 16
@@ -127,8 +130,15 @@ class EvaluationConfig:
     cube_size: float = 0.05
     seed: int = 0
     warm_bracket: float = 0.005
+    embedding_steps: int = 100
+    embedding_learning_rate: float = 1e-3
+    embedding_points: tuple = (1000, 1000, 500)
 
     def __post_init__(self):
+        object.__setattr__(self, "embedding_points", _positive_counts("evaluation.embedding_points",
+                                                                      self.embedding_points))
+        if self.embedding_steps < 0:
+            raise ValueError(f"evaluation.embedding_steps must be >= 0, got {self.embedding_steps}")
         steps = tuple(int(s) for s in self.steps)
         if not steps or steps != tuple(sorted(set(steps))) or steps[0] < 1:
             raise ValueError(f"evaluation.steps must be increasing positive integers, got {self.steps}")
@@ -199,14 +209,14 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # preferred at that length (docs/experiments.md).
     "quick": {
         "data": dict(points=4096, frames=180),
-        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64,
+        "model": dict(uv_resolution=64, neighbours=8, decoder_hidden=64, global_embedding=128,
                       additions=dict(body_prior=True, derivative_scale=60.0, learned_retention=True,
                                      prior_extremities=True)),
         "train": dict(stage1_steps=750, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
                       loss_weights=dict(surface=50.0, normal=1.0), perturbation_sigma=0.01,
                       stage1_points=(1024, 1024, 256),
                       stage2_points=(512, 512, 256), checkpoint_every=25, log_every=10),
-        "evaluation": dict(mesh_resolution=128),
+        "evaluation": dict(mesh_resolution=128, embedding_points=(512, 512, 256)),
     },
 }
 
@@ -229,7 +239,8 @@ PRESETS["smoke"] = _merged(PRESETS["quick"], {
     "model": dict(uv_resolution=32),
     "train": dict(stage1_steps=40, stage2_steps=8, stage1_points=(256, 256, 64), stage2_points=(128, 128, 64),
                   checkpoint_every=8, log_every=8),
-    "evaluation": dict(mesh_resolution=32, steps=(1, 2, 4), every=8),
+    "evaluation": dict(mesh_resolution=32, steps=(1, 2, 4), every=8, embedding_steps=20,
+                       embedding_points=(128, 128, 64)),
 })
 
 
@@ -466,15 +477,17 @@ def stale(recorded: dict, wanted: dict, sections, ignore=()) -> list[str]:
     """Why an artefact made from the inputs `recorded` is not the one `wanted` asks for: 'path:
     old there, new now' for every leaf of the two JSON records (nested dicts) under one of
     `sections` (dotted paths such as 'config.data' or 'config.model.h_min') and not under
-    `ignore` in which they differ, sorted by path; [] when the artefact is current. A
-    configuration field that a record lacks, one added since it was written, counts at its
-    default. The one staleness rule of every artefact: data root, cache, run, evaluation."""
+    `ignore` in which they differ, sorted by path; [] when the artefact is current. A field
+    that a record lacks in a section it holds is one added since the record was written, and
+    an added field keeps the behaviour before it by default: it is not a difference. The one
+    staleness rule of every artefact: data root, cache, run, evaluation."""
     old, new = _flat(recorded), _flat(wanted)
-    defaults = _flat(ExperimentConfig(preset="paper", **{name: cls() for name, cls in SECTIONS.items()}).to_json())
+    sections_held = {path.rsplit(".", 1)[0] for path in old if "." in path}
 
-    def recorded_value(path):
-        field = path.removeprefix("config.")
-        return old[path] if path in old else defaults.get(field)
+    def differs(path) -> bool:
+        if path not in old and "." in path and path.rsplit(".", 1)[0] in sections_held:
+            return False
+        return old.get(path) != new.get(path)
 
-    return [f"{path}: {recorded_value(path)!r} there, {new.get(path)!r} now" for path in sorted(set(old) | set(new))
-            if _under(path, sections) and not _under(path, ignore) and recorded_value(path) != new.get(path)]
+    return [f"{path}: {old.get(path)!r} there, {new.get(path)!r} now" for path in sorted(set(old) | set(new))
+            if _under(path, sections) and not _under(path, ignore) and differs(path)]

@@ -32,6 +32,7 @@ from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_predic
 from autoavatar_jax.model.additions import with_body_prior
 from autoavatar_jax.model.autoavatar import Frame, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, Rollout, rollout
+from autoavatar_jax.model.fitting import fit_embeddings, frame_points, training_mean
 from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.sharding import replicate, shard_leading
 
@@ -164,7 +165,8 @@ class StepRecord:
     distance_mm: scan-to-prediction (NaN when the prediction has no surface), None for a step
     meshed without being reported; volume_change: the MSE of this step against the one
     before (None where not computed); mesh when the caller asked for it; the SDF queries the
-    mesh took and a dense grid would have."""
+    mesh took and a dense grid would have; for the latent methods the RMS distance of the
+    step's predicted embedding to the training frames' mean (None otherwise)."""
 
     sequence: str
     start_index: int
@@ -176,6 +178,7 @@ class StepRecord:
     mesh: MeshResult | None
     queries: int
     dense_queries: int
+    embedding_distance: float | None = None
 
     @property
     def reported(self) -> bool:
@@ -200,11 +203,19 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
         return
     inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts, config,
                             settings.horizon)
+    if config.uses_latents:
+        inputs = inputs._replace(history=fitted_histories(avatar, arrays, starts, settings))
     # Committed where meshing reads it, as a restored checkpoint is: jit keys its executables
     # on whether arguments are committed, so a trained avatar and the untrained one of the
     # same configuration then share every compiled rollout, SDF and inside test.
     avatar = jax.device_put(avatar, jax.devices()[0] if mesh is None else mesh.devices.flat[0])
     result = sharded_rollouts(avatar, inputs, mesh, settings.warm_bracket)
+    distances = None
+    if config.uses_latents:
+        # How far each predicted embedding lies from the training mean (RMS per component):
+        # a collapse to the mean shape shows as a distance falling to zero.
+        offsets_from_mean = np.asarray(result.heights - training_mean(avatar))
+        distances = np.sqrt(np.mean(offsets_from_mean.reshape(len(starts), settings.horizon, -1) ** 2, axis=-1))
     keep_mesh = keep_mesh or (lambda start_index, step: False)
     keep = np.asarray(avatar.context.extremity) < 0.5
     offsets = None if scan_fractions is None else jnp.asarray(scan_fractions.offsets, jnp.float32)
@@ -232,7 +243,26 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
             if progress is not None:
                 progress.update(1)
             yield StepRecord(name, s, start, step, target, distance, volume, surface if keep_mesh(s, step) else None,
-                             surface.queries, surface.dense_queries)
+                             surface.queries, surface.dense_queries,
+                             None if distances is None else float(distances[s, step - 1]))
+
+
+def fitted_histories(avatar: Avatar, arrays: dict, starts, settings: EvaluationConfig):
+    """The latent methods' history (S,T,*E): each start's T frames before its first predicted
+    one fitted to their scans' point pools (`model.fitting.fit_embeddings`), the first from
+    the training frames' mean; the points drawn with settings.seed."""
+    history = avatar.config.history
+    frames = np.stack([np.arange(s - history, s) for s in starts])
+    pools, normals = (jnp.asarray(np.asarray(arrays[key])[frames], jnp.float32) for key in ("points", "normals"))
+    keys = jax.random.split(jax.random.key(settings.seed), frames.size).reshape(frames.shape)
+    draw = functools.partial(frame_points, counts=settings.embedding_points)
+    points = jax.vmap(jax.vmap(draw))(keys, pools, normals)
+    poses = jnp.asarray(np.asarray(arrays["poses"])[frames], jnp.float32)
+    start = jnp.broadcast_to(training_mean(avatar), (len(starts), *avatar.config.embedding_shape))
+    fit = functools.partial(fit_embeddings, steps=settings.embedding_steps,
+                            learning_rate=settings.embedding_learning_rate)
+    embeddings, _ = jax.vmap(fit, in_axes=(None, 0, 0, 0))(avatar, poses, points, start)
+    return embeddings
 
 
 # The untrained rows and the method whose untrained model, with the body prior, each one is.
@@ -265,7 +295,12 @@ def summarise(records: list[StepRecord], settings: EvaluationConfig) -> dict:
     volume_records = [r for r in reported if r.step in settings.volume_steps]
     if volume_records and all(r.volume_change is not None for r in volume_records):
         volume = {str(step): _mean([r.volume_change for r in by_step[step]]) for step in settings.volume_steps}
+    latent = {}
+    if reported and reported[0].embedding_distance is not None:
+        latent["embedding_distance_to_mean"] = {str(step): _mean([r.embedding_distance for r in rs])
+                                                for step, rs in by_step.items()}
     return {
+        **latent,
         "scan_to_pred_mm": {str(step): _mean([r.distance_mm for r in rs]) for step, rs in by_step.items()},
         "volume_change_mse": volume,
         "starts": len({(r.sequence, r.start) for r in reported}),

@@ -67,6 +67,8 @@ from autoavatar_jax.train import train
 from experiments import report
 
 DEFAULT_METHODS = ("ours", "pose_dpose", "pose")
+# `--methods table1`: every method of the paper's Table 1.
+TABLE_1_METHODS = ("ours", "l_embed", "g_embed", "pose_dpose", "pose_tcn", "pose")
 NUM_STAGES = 5
 RECORD = "experiment.json"
 
@@ -78,7 +80,8 @@ def parse_args(argv=None):
                         help="a DFaust/AMASS tree (default: the built-in synthetic subject)")
     parser.add_argument("--subject", type=str, default=None, help="subject id (default: 90001 or the only one)")
     parser.add_argument("--methods", type=str, default=",".join(DEFAULT_METHODS),
-                        help=f"comma-separated, from {', '.join(METHODS)}")
+                        help=f"comma-separated, from {', '.join(METHODS)}; or table1, all of the paper's "
+                             "Table 1")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/dfaust-<subject>)")
     parser.add_argument("--resume", action="store_true", help="continue interrupted trainings")
     parser.add_argument("--force", action="store_true",
@@ -102,6 +105,8 @@ def main(argv=None) -> int:
 
 
 def _methods(text: str) -> list[str]:
+    if text.strip() == "table1":
+        return list(TABLE_1_METHODS)
     methods = [m.strip() for m in text.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:

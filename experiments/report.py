@@ -27,8 +27,11 @@ SETS = ("interpolation", "extrapolation")
 METRICS = ("scan_to_pred_mm", "volume_change_mse")
 # Every row's display label by its method id; results, tables and plots are keyed by the id.
 LABELS = {"body": "Body (untrained)", "hold": "Hold (untrained)", **PAPER_NAMES}
-# Rows in the paper's order, the untrained ones first.
-ROW_ORDER = ("body", "hold", "pose", "pose_tcn", "pose_dpose", "ours")
+# Rows in the paper's order, the untrained ones first, and Table 1's groups.
+ROW_ORDER = ("body", "hold", "pose", "pose_tcn", "pose_dpose", "g_embed", "l_embed", "ours")
+GROUPS = {"body": "Untrained", "hold": "Untrained", "pose": "Non-autoregressive", "pose_tcn": "Non-autoregressive",
+          "pose_dpose": "Non-autoregressive", "g_embed": "Autoregressive", "l_embed": "Autoregressive",
+          "ours": "Autoregressive"}
 
 
 def row_additions(model: ModelConfig) -> list[str]:
@@ -47,6 +50,10 @@ PAPER_TABLE_1 = {
                      "volume_change_mse": [0.01364, 0.01323, 0.01350, 0.01399, 0.01416]},
         "pose_dpose": {"scan_to_pred_mm": [3.852, 3.841, 3.764, 3.972, 4.164, 4.156],
                        "volume_change_mse": [0.01288, 0.01247, 0.01273, 0.01311, 0.01321]},
+        "g_embed": {"scan_to_pred_mm": [2.932, 3.006, 3.131, 3.462, 3.756, 3.793],
+                    "volume_change_mse": [0.01179, 0.01168, 0.01199, 0.01248, 0.01265]},
+        "l_embed": {"scan_to_pred_mm": [1.784, 2.138, 2.863, 4.250, 5.448, 5.916],
+                    "volume_change_mse": [0.01003, 0.01180, 0.01466, 0.01716, 0.01844]},
         "ours": {"scan_to_pred_mm": [1.569, 1.914, 2.587, 3.627, 4.736, 5.255],
                  "volume_change_mse": [0.00902, 0.01053, 0.01258, 0.01456, 0.01565]},
     },
@@ -57,6 +64,10 @@ PAPER_TABLE_1 = {
                      "volume_change_mse": [0.01020, 0.01038, 0.01064, 0.01040, 0.01029]},
         "pose_dpose": {"scan_to_pred_mm": [3.984, 3.991, 4.017, 4.063, 4.162, 4.190],
                        "volume_change_mse": [0.00992, 0.01014, 0.01048, 0.01029, 0.01013]},
+        "g_embed": {"scan_to_pred_mm": [2.884, 2.926, 3.043, 3.258, 3.577, 3.787],
+                    "volume_change_mse": [0.00936, 0.00959, 0.00995, 0.00996, 0.00998]},
+        "l_embed": {"scan_to_pred_mm": [1.329, 1.539, 2.079, 3.326, 4.578, 5.192],
+                    "volume_change_mse": [0.00648, 0.00821, 0.01100, 0.01308, 0.01402]},
         "ours": {"scan_to_pred_mm": [1.150, 1.361, 1.834, 2.689, 3.789, 4.526],
                  "volume_change_mse": [0.00567, 0.00715, 0.00915, 0.01039, 0.01107]},
     },
@@ -96,16 +107,17 @@ def markdown_tables(results: dict, settings: dict) -> str:
         if metric == "volume_change_mse" and settings.get("volume_change_skipped"):
             lines += [f"Skipped: {settings['volume_change_skipped']}.", ""]
         steps = [str(s) for s in settings["evaluation"]["steps"] if metric == "scan_to_pred_mm" or s >= 2]
-        lines += ["| set | method | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
+        lines += ["| set | group | method | " + " | ".join(steps) + " |", "|---|---|---|" + "---|" * len(steps)]
         for name in SETS:
             for method in _ordered(results.get(name, {})):
                 row = results[name][method]
                 values = row.get(metric) or {}
-                lines.append(f"| {name} | **{row.get('label', LABELS.get(method, method))}** (this run) | "
+                label = row.get("label", LABELS.get(method, method))
+                lines.append(f"| {name} | {GROUPS.get(method, '')} | **{label}** (this run) | "
                              + " | ".join(_cell(values.get(s), metric) for s in steps) + " |")
             for method in _ordered(PAPER_TABLE_1[name]):
                 paper = dict(zip(PAPER_STEPS[metric], PAPER_TABLE_1[name][method][metric]))
-                lines.append(f"| {name} | {LABELS[method]} (paper, real DFaust) | "
+                lines.append(f"| {name} | {GROUPS[method]} | {LABELS[method]} (paper, real DFaust) | "
                              + " | ".join(_cell(paper.get(s), metric) for s in steps) + " |")
         lines.append("")
         legend = _legend({row: entry for name in SETS for row, entry in results.get(name, {}).items()})
