@@ -83,7 +83,7 @@ def pytest_configure(config):
 # once: the tiny experiment, the compiled training steps, the full body. The evaluation tests
 # read the tiny cache, which the experiment's worker already holds when it gets to them.
 WORKER_GROUPS = {
-    "test_animate": "experiment", "test_experiment": "experiment", "test_train": "training",
+    "test_animate": "experiment", "test_experiment": "experiment", "test_train": "training", "test_latent": "training",
     "test_data_formats": "full-body", "test_observers": "full-body", "test_synthetic4d": "full-body",
     "test_synthetic_body": "full-body", "test_uv": "full-body",
 }
