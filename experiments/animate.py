@@ -59,6 +59,7 @@ from autoavatar_jax.meshing import MeshResult
 from autoavatar_jax.metrics import closest_distances
 from autoavatar_jax.model.autoavatar import PAPER_NAMES, Frame, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, Rollout
+from autoavatar_jax.model.fitting import training_mean
 from autoavatar_jax.runs import RunDir, load_run
 
 SYNTHETIC_PREFIX = "synthetic:"
@@ -228,7 +229,8 @@ def check_motion(motion: Motion, config: ModelConfig) -> None:
 def motion_inputs(poses, first: int, config: ModelConfig, num_vertices: int, history=None) -> RolloutInputs:
     """RolloutInputs of one start predicting frames first .. L-1 of poses (L,75): poses
     (1, F-1+L-first, 75), the F-1 poses before `first` being frame 0 repeated where they would
-    precede the motion; history (1,T,N), zeros when None (only 'ours' reads it)."""
+    precede the motion; history (T,N) (or (T,*E) for the latent baselines), zeros when None
+    (only the autoregressive methods read it)."""
     before = config.pose_frames - 1
     poses = np.asarray(poses, np.float32)
     padded = np.concatenate([np.repeat(poses[:1], before, axis=0), poses])
@@ -264,7 +266,11 @@ def history_from(segment: Segment, target: Avatar):
 def predict(avatar: Avatar, poses, baseline: Avatar | None = None) -> list[Segment]:
     """The segments predicting every frame of poses (L,75): one rollout of a
     non-autoregressive avatar, or for 'ours' the baseline's first T frames then Ours' rollout
-    from the heights of those."""
+    from the heights of those; the latent baselines start from T copies of the training
+    frames' mean embedding, a motion having no scans to fit their history to."""
+    if avatar.config.uses_latents:
+        mean = training_mean(avatar)
+        return [predict_segment(avatar, poses, 0, jnp.broadcast_to(mean, (avatar.config.history, *mean.shape)))]
     if not avatar.config.uses_heights:
         return [predict_segment(avatar, poses)]
     if baseline is None:

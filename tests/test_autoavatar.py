@@ -15,6 +15,7 @@ from autoavatar_jax.model.autoavatar import METHODS, AutoAvatar, ModelConfig, bu
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.decoder import decode, init_decoder, neighbour_geometry
 from autoavatar_jax.model.frame import frame_neighbours, frame_sdf, freeze_extremities, posed_frame
+from autoavatar_jax.model.latent import LATENT_METHODS
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
 from autoavatar_jax.runs import EARLIER_DECODER_NAMES, Checkpoints, TrainState
 
@@ -81,7 +82,8 @@ READS = {
 }
 
 
-@pytest.mark.parametrize("method", METHODS)
+# The latent methods read embeddings, not heights: tests/test_latent.py holds their inputs.
+@pytest.mark.parametrize("method", [m for m in METHODS if m not in LATENT_METHODS])
 def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body):
     """With live parameters, each method's features and SDF change with exactly the inputs it
     reads: heights for 'ours' only, every pose of its window (all 16 for the TCN, the predicted

@@ -116,5 +116,8 @@ def test_stale_names_the_differing_fields_of_the_given_sections_only():
     # A dotted path picks one field; ignore leaves fields out of a section.
     assert stale(old, new, ("data.frames", "evaluation")) == ["evaluation.every: 20 there, 10 now"]
     assert stale(old, new, ("data", "evaluation"), ignore=("evaluation.every",)) == ["data.points: 4096 there, 100 now"]
-    # A field only one side has differs too.
-    assert stale({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}, ("a",)) == ["a.c: None there, 2 now"]
+    # A field the record lacks in a section it holds was added since: not a difference; one
+    # that is gone now, or a whole section the record lacks, is.
+    assert stale({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}, ("a",)) == []
+    assert stale({"a": {"b": 1, "c": 2}}, {"a": {"b": 1}}, ("a",)) == ["a.c: 2 there, None now"]
+    assert stale({}, {"a": {"b": 1}}, ("a",)) == ["a.b: None there, 1 now"]

@@ -47,10 +47,10 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     assert "**Hold (untrained)** (this run)" in markdown and "Rows marked 'untrained'" in markdown
     # Rows in the paper's order, the additions once in a legend instead of in the rows.
     table = markdown.split("## ")[1]
-    assert [table.index(f"| interpolation | **{label}** (this run)") for label in
-            ("Body (untrained)", "Hold (untrained)", "Pose", "Ours")] == sorted(
-        table.index(f"| interpolation | **{label}** (this run)") for label in
-        ("Body (untrained)", "Hold (untrained)", "Pose", "Ours"))
+    rows = [table.index(f"| interpolation | {report.GROUPS[m]} | **{report.LABELS[m]}** (this run)")
+            for m in ("body", "hold", "pose", "ours")]
+    assert rows == sorted(rows)
+    assert "| interpolation | Autoregressive | L-embed (paper, real DFaust) | 1.784 | 2.138 |" in table
     assert markdown.count("Additions to the paper in this run's rows: ") == 1
     assert f"Ours: {', '.join(OURS_ADDITIONS)}" in markdown
     assert (out / "error_vs_rollout.png").stat().st_size > 10_000
@@ -450,4 +450,4 @@ def test_rows_list_the_additions_to_the_paper_that_are_on():
     assert report._ordered(["ours", "pose_dpose", "hold", "pose", "body", "pose_tcn"]) == [
         "body", "hold", "pose", "pose_tcn", "pose_dpose", "ours"]
     assert {report.LABELS[m] for m in report.ROW_ORDER} == {"Body (untrained)", "Hold (untrained)", "Pose",
-                                                             "PoseTCN", "Pose+dPose", "Ours"}
+                                                             "PoseTCN", "Pose+dPose", "G-embed", "L-embed", "Ours"}

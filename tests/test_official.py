@@ -215,9 +215,12 @@ def test_import_writes_a_run_that_load_run_opens_and_export_gives_the_tensors_ba
     })
     path = tmp_path / "dyn_net_097500.pth"
     official.save_state_dict(checkpoint, path)
+    indices = np.random.default_rng(7).choice(n, 600, replace=False)
+    np.savez(tmp_path / "smpl_resample_idxs.npz", idxs=indices)
     run = tmp_path / "imported"
-    assert main(["import", str(path), "--out", str(run)]) == 0
+    assert main(["import", str(path), "--out", str(run), "--observers", str(tmp_path / "smpl_resample_idxs.npz")]) == 0
     avatar, config = load_run(run)
+    np.testing.assert_array_equal(np.asarray(avatar.context.observers), np.sort(indices))
     assert config.model.official_conventions and config.model.uv_resolution == SIZE
     np.testing.assert_array_equal(np.asarray(avatar.context.body.v_template), np.asarray(body.v_template))
     np.testing.assert_array_equal(np.asarray(avatar.context.body.posedirs), np.asarray(body.posedirs))
