@@ -11,15 +11,17 @@ partials in distance and cosine, written out, that the IGR loss's spatial gradie
 from __future__ import annotations
 
 import functools
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+# The k-NN lives in model.neighbours; the decoder's callers may still import it from here.
+from autoavatar_jax.model.neighbours import knn as knn
+from autoavatar_jax.model.neighbours import knn_blocked as knn_blocked
+
 NUM_FREQUENCIES = 4
 GEOMETRY_CHANNELS = 2 + 4 * NUM_FREQUENCIES
-KNN_CHUNK = 4096
 SOFTPLUS_BETA = 100.0
 # Under the squared norm of weight normalisation, as flax.linen.WeightNorm's default.
 WEIGHT_NORM_EPSILON = 1e-12
@@ -41,47 +43,6 @@ def _softplus_jvp(beta, threshold, primals, tangents):
     scaled = beta * x
     slope = jnp.where(scaled > threshold, 1.0, jax.nn.sigmoid(jnp.minimum(scaled, threshold)))
     return softplus(x, beta, threshold), slope * t
-
-
-def knn(queries, observers, k: int):
-    """Exact k nearest observers of each query. queries (P,3), observers (M,3) ->
-    indices (P,k) int32, nearest first. Evaluated in equal chunks of at most KNN_CHUNK queries
-    so that the (chunk, M) distance matrix, not (P, M), bounds the memory.
-
-    A full `top_k` over all M observers costs many times the distance matrix on XLA:CPU
-    (docs/experiments.md), so the observers are cut into about sqrt(M k) blocks and the k
-    nearest are taken from the k blocks with the nearest block minima. This is exact: the k-th
-    smallest block minimum tau is the distance of an observer, so at least k observers of
-    those blocks lie within tau, and every observer of any other block lies at tau or beyond,
-    its block's minimum being at least tau.
-    """
-    p, m = queries.shape[0], observers.shape[0]
-    if m < k:
-        raise ValueError(f"knn needs at least k = {k} observers, got {m}")
-    # Equal chunks: 4500 queries are two of 2250, not 4096 and 4096 of padding.
-    chunks = -(-p // KNN_CHUNK)
-    chunk = -(-p // chunks)
-    padded = jnp.concatenate([queries, jnp.zeros((chunks * chunk - p, 3), queries.dtype)]).reshape(chunks, chunk, 3)
-    size = max(1, round(math.sqrt(m / k)))
-    blocks = -(-m // size)
-    squared = jnp.sum(observers**2, axis=-1)
-    # Padding observers sit at infinity, beyond every real one.
-    squared = jnp.concatenate([squared, jnp.full((blocks * size - m,), jnp.inf, squared.dtype)])
-    observers = jnp.concatenate([observers, jnp.zeros((blocks * size - m, 3), observers.dtype)])
-
-    def nearest(block):
-        # |q|^2 is the same for every observer of a query, so it does not change the ranking.
-        distance = squared[None, :] - 2.0 * block @ observers.T
-        if blocks <= k:
-            return jax.lax.top_k(-distance, k)[1]
-        grouped = distance.reshape(chunk, blocks, size)
-        chosen = jax.lax.top_k(-grouped.min(axis=-1), k)[1]
-        candidates = jnp.take_along_axis(grouped, chosen[:, :, None], axis=1).reshape(chunk, k * size)
-        best = jax.lax.top_k(-candidates, k)[1]
-        return jnp.take_along_axis(chosen, best // size, axis=1) * size + best % size
-
-    indices = jax.lax.map(nearest, jax.lax.stop_gradient(padded))
-    return indices.reshape(-1, k)[:p].astype(jnp.int32)
 
 
 def fourier_encode(x):

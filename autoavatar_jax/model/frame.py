@@ -15,8 +15,9 @@ import jax
 from autoavatar_jax.body.model import BodyModel, lbs, vertex_normals
 from autoavatar_jax.body.uv import UVRaster
 from autoavatar_jax.model import features as F
-from autoavatar_jax.model.decoder import knn, neighbour_geometry
+from autoavatar_jax.model.decoder import neighbour_geometry
 from autoavatar_jax.model.heights import signed_heights
+from autoavatar_jax.model.neighbours import knn
 
 if TYPE_CHECKING:
     from autoavatar_jax.model.autoavatar import ModelConfig
