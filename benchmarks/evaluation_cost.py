@@ -2,6 +2,8 @@
 
 python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_leg_jump]
     [--mesh-resolution 128] [--repeats 2] [--warm-bracket METRES] [--horizon 30]
+    [--knn-queries 100000] [--knn-neighbours 20]
+python benchmarks/evaluation_cost.py [--preset quick] [--knn-queries 100000] [--knn-neighbours 20]
 
 For the first start of an evaluation sequence: the rollout to the horizon (which keeps every
 step's Frame, so what follows decodes only; with a warm bracket also the same rollout
@@ -11,6 +13,12 @@ inside test of the prediction at the cube points around every registration verte
 scan's inside fractions of one frame, and one scan-to-prediction distance. Each is timed
 after a warm-up call (compile excluded; the compile time of the first call is reported
 apart).
+
+The k-NN and `Avatar.sdf` on that frame, per 10^5 queries on and near its posed surface,
+with the blocked search (the k-NN before the cell list) and with the cell list side by side,
+and the share of queries that fall back to the blocked search; --knn-neighbours times the
+k-NN alone at other k too. Without --run, that section alone on an untrained avatar of
+--preset on the built-in body, in an everyday pose.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import dataclasses
 import json
 import sys
 import time
+from unittest import mock
 
 from autoavatar_jax.host import add_allocator_flag, allocator_choice
 
@@ -30,6 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from autoavatar_jax.body.synthetic import everyday_poses, synthetic_body
+from autoavatar_jax.configs import get_config
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import (
     ScanFractions,
@@ -42,8 +53,13 @@ from autoavatar_jax.evaluate import (
     start_frames,
 )
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
+from autoavatar_jax.model import features as F
+from autoavatar_jax.model import frame as frame_module
+from autoavatar_jax.model.autoavatar import build_context
+from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.heights import crossed
-from autoavatar_jax.runs import RunDir, load_run
+from autoavatar_jax.model.neighbours import build_cell_list, cell_candidates, knn, knn_blocked
+from autoavatar_jax.runs import RunDir, init_state, load_run
 
 
 def _timed(fn, repeats: int):
@@ -58,9 +74,59 @@ def _timed(fn, repeats: int):
     return result, round(first, 3), round(float(np.median(times)), 3)
 
 
+def knn_cost(avatar: Avatar, frame, count: int, repeats: int, other_neighbours=()) -> dict:
+    """Seconds per 10^5 queries of the k-NN and of `Avatar.sdf` on a frame, with the blocked
+    search and with the cell list, and the share of queries the cell list hands to the blocked
+    search; for each k of other_neighbours the k-NN alone. Two sets of `count` world points
+    along the posed body's vertex normals: within 1 cm of the surface (meshing near it, the
+    inside test, the root find's later passes) and over the heights' range (the re-encoding's
+    bracket samples)."""
+    config = avatar.config
+    rng = np.random.default_rng(0)
+    vertex = rng.integers(0, frame.vertices.shape[0], count)
+    offsets = {"surface": rng.uniform(-0.01, 0.01, count),
+               "height_range": rng.uniform(config.h_min, config.h_max, count)}
+    per_1e5 = lambda seconds: round(seconds * 1e5 / count, 4)  # noqa: E731
+    after = jax.jit(lambda avatar, frame, points: avatar.sdf(frame, points))
+    # Traced on its first call, under the patch below: Avatar.sdf with the blocked search.
+    before = jax.jit(lambda avatar, frame, points: avatar.sdf(frame, points))
+    report = {"neighbours": config.neighbours, "observers": int(frame.observers.shape[0]), "queries": count}
+    for name, offset in offsets.items():
+        points = frame.vertices[vertex] + jnp.asarray(offset, jnp.float32)[:, None] * frame.normals[vertex]
+        local = F.to_root_frame(points, frame.joint_frames)
+        entry = {}
+        for k in (config.neighbours, *other_neighbours):
+            suffix = "" if k == config.neighbours else f"_k{k}"
+            exact = jax.jit(lambda q, o, k=k: cell_candidates(build_cell_list(o, k), q, k)[1].mean())
+            entry[f"fallback_fraction{suffix}"] = round(1.0 - float(exact(local, frame.observers)), 4)
+            for label, search in (("blocked", knn_blocked), ("cells", knn)):
+                timed = jax.jit(lambda q, o, search=search, k=k: search(q, o, k))
+                entry[f"knn_{label}{suffix}"] = per_1e5(_timed(lambda: timed(local, frame.observers), repeats)[2])
+        entry["sdf_cells"] = per_1e5(_timed(lambda: after(avatar, frame, points), repeats)[2])
+        # Avatar.sdf finds its neighbours through model.frame's knn: the blocked search in its place.
+        with mock.patch.object(frame_module, "knn", knn_blocked):
+            entry["sdf_blocked"] = per_1e5(_timed(lambda: before(avatar, frame, points), repeats)[2])
+        report[name] = entry
+    return report
+
+
+def untrained_avatar_frame(preset: str):
+    """An untrained avatar of a preset on the built-in body (`runs.init_state`'s parameters)
+    and the frame it predicts from a flat history in the 'arms_raised' pose."""
+    config = get_config(preset)
+    body, layout = synthetic_body()
+    context = build_context(body, layout, config.model)
+    avatar = Avatar(init_state(config, context).params, context, config.model)
+    poses = jnp.tile(jnp.asarray(everyday_poses()["arms_raised"])[None], (config.model.pose_frames, 1))
+    history = jnp.zeros(config.model.history_shape(body.num_vertices), jnp.float32)
+    return avatar, jax.jit(lambda avatar, history, poses: avatar.frame(history, poses))(avatar, history, poses)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", required=True)
+    parser.add_argument("--run", default=None, help="a trained run; without it, the k-NN section alone on an "
+                                                   "untrained avatar of --preset")
+    parser.add_argument("--preset", default="quick", help="the untrained avatar's preset, without --run")
     parser.add_argument("--cache", default=None)
     parser.add_argument("--sequence", default="one_leg_jump")
     parser.add_argument("--mesh-resolution", type=int, default=128)
@@ -68,8 +134,17 @@ def main():
     parser.add_argument("--horizon", type=int, default=30, help="rollout steps (the paper's 30)")
     parser.add_argument("--warm-bracket", type=float, default=None,
                         help="metres; 0 re-encodes with the full bracket (default: the run's evaluation setting)")
+    parser.add_argument("--knn-queries", type=int, default=100_000, help="queries per set the k-NN section times")
+    parser.add_argument("--knn-neighbours", default="", help="comma-separated k at which the k-NN is timed too")
     add_allocator_flag(parser)
     args = parser.parse_args()
+    other_neighbours = tuple(int(k) for k in args.knn_neighbours.split(",") if k)
+    if args.run is None:
+        avatar, frame = untrained_avatar_frame(args.preset)
+        report = {"preset": args.preset, "host_allocator": HOST_ALLOCATOR,
+                  "knn": knn_cost(avatar, frame, args.knn_queries, args.repeats, other_neighbours)}
+        print(json.dumps(report, indent=1))
+        return
     cache = Cache(args.cache or RunDir(args.run).record()["cache"])
     avatar, run_config = load_run(args.run, cache)
     config = avatar.config
@@ -135,6 +210,7 @@ def main():
         report.update(prediction_inside_test_s=inside_seconds, prediction_inside_first_call_s=inside_first,
                       inside_points=int(points.shape[0]),
                       scan_inside_fractions_s=round(time.perf_counter() - started, 3))
+    report["knn"] = knn_cost(avatar, frame, args.knn_queries, args.repeats, other_neighbours)
     report["frames_in_cache"] = sum(s["frames"] for s in cache.sequences.values())
     print(json.dumps(report, indent=1))
 

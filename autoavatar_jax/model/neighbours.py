@@ -187,7 +187,7 @@ def cell_candidates(cells: CellList, queries, k: int):
     def search(block):
         scaled = (block - cells.origin) / cells.cell_size
         # Beyond one cell outside the grid any cell reads the same: none of its observers.
-        cell = jnp.clip(jnp.floor(scaled), -2, shape + 1).astype(jnp.int32)
+        cell = jnp.clip(jnp.floor(scaled), 0, shape - 1).astype(jnp.int32)
         x = cell[:, None, 0] + columns[:, 0]
         y = cell[:, None, 1] + columns[:, 1]
         low_z = jnp.maximum(cell[:, 2] - 1, 0)[:, None]
