@@ -187,7 +187,7 @@ def cell_candidates(cells: CellList, queries, k: int):
     def search(block):
         scaled = (block - cells.origin) / cells.cell_size
         # Beyond one cell outside the grid any cell reads the same: none of its observers.
-        cell = jnp.clip(jnp.floor(scaled), 0, shape - 1).astype(jnp.int32)
+        cell = jnp.clip(jnp.floor(scaled), -2, shape + 1).astype(jnp.int32)
         x = cell[:, None, 0] + columns[:, 0]
         y = cell[:, None, 1] + columns[:, 1]
         low_z = jnp.maximum(cell[:, 2] - 1, 0)[:, None]
@@ -206,6 +206,7 @@ def cell_candidates(cells: CellList, queries, k: int):
         to_low = jnp.where(cell >= 2, block - low_face, jnp.inf)
         to_high = jnp.where(cell + 2 < shape, high_face - block, jnp.inf)
         boundary = jnp.minimum(to_low, to_high).min(axis=-1) - tolerance
+        # A minimum, not the last column: XLA:CPU sorts whole rows for a top_k sliced to one column.
         kth = -nearest.min(axis=-1)
         exact = (count <= capacity).all(axis=-1) & (boundary > 0) & (kth <= boundary * boundary)
         return cells.order[slot], exact
