@@ -12,7 +12,7 @@ import pytest
 from autoavatar_jax.body.model import vertex_normals
 from autoavatar_jax.body.observers import farthest_point_observers
 from autoavatar_jax.model import neighbours as N
-from autoavatar_jax.model.neighbours import build_cell_list, cell_candidates, knn, knn_blocked
+from autoavatar_jax.model.neighbours import build_cell_list, cell_candidates, knn, knn_blocked, region_boundary
 
 # Enough queries for the cell list (N.CELL_LIST_MIN_QUERIES) and several fallback chunks;
 # the clouds' tests share it, so that their programs compile once.
@@ -112,6 +112,26 @@ def test_every_query_outside_the_grid_falls_back():
     assert not np.asarray(exact).any()
     assert QUERIES > 4 * N.FALLBACK_CHUNK
     assert_nearest(knn(queries, observers, 8), queries, observers)
+
+
+def test_region_boundary_is_the_nearest_cell_beyond_the_27():
+    # Each grid cell as a box: no cell outside a query's 27 lies nearer than region_boundary
+    # (an observer in it could be missed), and from inside the grid the nearest one lies at it.
+    observers = cloud(600, 600)
+    queries = np.concatenate([cloud(19, 1000, spread=1.25), cloud(20, 200, spread=3.0)])
+    cells = jax.jit(functools.partial(build_cell_list, k=8))(observers)
+    boundary = np.asarray(jax.jit(region_boundary)(cells, queries), np.float64)
+    origin, edge, shape = np.asarray(cells.origin, np.float64), float(cells.cell_size), np.asarray(cells.shape)
+    assert (shape >= 5).all()
+    cell = np.clip(np.floor((queries - origin) / edge), -2, shape + 1)
+    grid = np.stack(np.meshgrid(*(np.arange(n) for n in shape), indexing="ij"), axis=-1).reshape(-1, 3)
+    low = origin + grid * edge
+    box_distance = np.linalg.norm(queries[:, None] - np.clip(queries[:, None], low, low + edge), axis=-1)
+    beyond = (np.abs(grid[None] - cell[:, None]) > 1).any(axis=-1)
+    nearest_beyond = np.where(beyond, box_distance, np.inf).min(axis=1)
+    assert (boundary <= nearest_beyond + 1e-6).all()
+    in_grid = ((cell >= 0) & (cell < shape)).all(axis=1)
+    np.testing.assert_allclose(boundary[in_grid], nearest_beyond[in_grid], rtol=1e-5, atol=1e-6)
 
 
 def test_exactness_test_rejects_what_the_cells_cannot_answer():

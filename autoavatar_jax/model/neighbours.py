@@ -165,6 +165,25 @@ def build_cell_list(observers, k: int) -> CellList:
     return CellList(order, observers[order].T, first, origin, cell_size, shape)
 
 
+def query_cells(cells: CellList, queries):
+    """The cell (P,3) int32 of each query (P,3), those more than a cell outside the grid moved
+    to the first cell beyond it that none of the 27 around reaches: any farther cell reads
+    the same, none of its observers."""
+    return jnp.clip(jnp.floor((queries - cells.origin) / cells.cell_size), -2, cells.shape + 1).astype(jnp.int32)
+
+
+def region_boundary(cells: CellList, queries):
+    """The distance (P,) from each query (P,3) to the nearest face of the box of the 27 cells
+    around its own (`query_cells`) beyond which the grid has cells, inf where it has none:
+    every observer outside those 27 cells lies at least this far from the query."""
+    cell = query_cells(cells, queries)
+    low_face = cells.origin + (cell - 1) * cells.cell_size
+    high_face = cells.origin + (cell + 2) * cells.cell_size
+    to_low = jnp.where(cell >= 2, queries - low_face, jnp.inf)
+    to_high = jnp.where(cell + 2 < cells.shape, high_face - queries, jnp.inf)
+    return jnp.minimum(to_low, to_high).min(axis=-1)
+
+
 def cell_candidates(cells: CellList, queries, k: int):
     """The k nearest of each query among the observers of the 3 x 3 x 3 cells around its own,
     and whether they are its k nearest of all: queries (P,3) -> indices (P,k) int32, nearest
@@ -172,9 +191,9 @@ def cell_candidates(cells: CellList, queries, k: int):
 
     The cells are read as 9 runs of 3 cells along the last axis, contiguous in the sorted
     order, each up to `run_capacity(k)` observers. A query is exact when no run was cut short
-    and its k-th candidate is no farther than the nearest face of the 27 cells' box beyond
-    which the grid has cells: every observer that was not a candidate lies beyond such a face.
-    Queries more than a cell outside the grid read no observers and are not exact."""
+    and its k-th candidate is no farther than `region_boundary`, since every observer that
+    was not a candidate lies beyond it. Queries more than a cell outside the grid read no
+    observers and are not exact."""
     capacity = run_capacity(k)
     shape = cells.shape
     columns = jnp.asarray(COLUMN_OFFSETS, jnp.int32)
@@ -185,9 +204,7 @@ def cell_candidates(cells: CellList, queries, k: int):
     read_run = jax.vmap(jax.vmap(run))
 
     def search(block):
-        scaled = (block - cells.origin) / cells.cell_size
-        # Beyond one cell outside the grid any cell reads the same: none of its observers.
-        cell = jnp.clip(jnp.floor(scaled), -2, shape + 1).astype(jnp.int32)
+        cell = query_cells(cells, block)
         x = cell[:, None, 0] + columns[:, 0]
         y = cell[:, None, 1] + columns[:, 1]
         low_z = jnp.maximum(cell[:, 2] - 1, 0)[:, None]
@@ -200,12 +217,7 @@ def cell_candidates(cells: CellList, queries, k: int):
         distance = jnp.where(jnp.arange(capacity) < count[:, :, None], _squared_norm(offset, axis=2), jnp.inf)
         nearest, chosen = jax.lax.top_k(-distance.reshape(block.shape[0], -1), k)
         slot = jnp.take_along_axis(start, chosen // capacity, axis=1) + chosen % capacity
-        low_face = cells.origin + (cell - 1) * cells.cell_size
-        high_face = cells.origin + (cell + 2) * cells.cell_size
-        # A face with no grid cells beyond it has no observers beyond it either.
-        to_low = jnp.where(cell >= 2, block - low_face, jnp.inf)
-        to_high = jnp.where(cell + 2 < shape, high_face - block, jnp.inf)
-        boundary = jnp.minimum(to_low, to_high).min(axis=-1) - tolerance
+        boundary = region_boundary(cells, block) - tolerance
         # A minimum, not the last column: XLA:CPU sorts whole rows for a top_k sliced to one column.
         kth = -nearest.min(axis=-1)
         exact = (count <= capacity).all(axis=-1) & (boundary > 0) & (kth <= boundary * boundary)
