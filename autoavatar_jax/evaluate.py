@@ -63,10 +63,11 @@ class RolloutInputs(NamedTuple):
     history: jax.Array
 
 
-def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int) -> RolloutInputs:
+def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int, histories=None) -> RolloutInputs:
     """Slices a sequence's poses (L,75) and ground-truth heights (L,N) into RolloutInputs for
-    the first predicted frames `starts` (S,)."""
-    poses, heights, starts = np.asarray(poses), np.asarray(heights), np.asarray(starts)
+    the first predicted frames `starts` (S,); histories (S,T,*E) given (the latent methods'
+    fitted embeddings) are the history instead, and heights is then not read."""
+    poses, starts = np.asarray(poses), np.asarray(starts)
     before = config.pose_frames - 1
     if len(starts) and (starts.min() < reads_before(config) or starts.max() + horizon > len(poses)):
         raise ValueError(
@@ -74,7 +75,9 @@ def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int) ->
             f"each, in a sequence of {len(poses)} frames"
         )
     pose_windows = np.stack([poses[s - before : s + horizon] for s in starts])
-    histories = np.stack([heights[s - config.history : s] for s in starts])
+    if histories is None:
+        heights = np.asarray(heights)
+        histories = np.stack([heights[s - config.history : s] for s in starts])
     return RolloutInputs(jnp.asarray(pose_windows, jnp.float32), jnp.asarray(histories, jnp.float32))
 
 
@@ -201,10 +204,9 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
     starts = first + start_frames(stop - first, reads_before(config), settings.horizon, settings.every)
     if len(starts) == 0:
         return
-    inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts, config,
-                            settings.horizon)
-    if config.uses_latents:
-        inputs = inputs._replace(history=fitted_histories(avatar, arrays, starts, settings))
+    histories = fitted_histories(avatar, arrays, starts, settings) if config.uses_latents else None
+    inputs = rollout_inputs(arrays["poses"], None if config.uses_latents else arrays["heights"], starts, config,
+                            settings.horizon, histories)
     # Committed where meshing reads it, as a restored checkpoint is: jit keys its executables
     # on whether arguments are committed, so a trained avatar and the untrained one of the
     # same configuration then share every compiled rollout, SDF and inside test.

@@ -319,22 +319,28 @@ def _bilinear_taps(layout: UVLayout, s: int):
     v2uv = layout.v2uv
     valid = v2uv >= 0
     uv = layout.verts_uv[np.where(valid, v2uv, 0)]
-    x = uv[..., 0] * s - 0.5
-    y = (1.0 - uv[..., 1]) * s - 0.5
+    image = np.stack([uv[..., 0], 1.0 - uv[..., 1]], axis=-1)
+    return bilinear_taps(image, valid / valid.sum(axis=1, keepdims=True), s)
+
+
+def bilinear_taps(image, copy_weights, s: int, zero_padded: bool = False):
+    """Flat texel indices (N,4K) int64 and weights (N,4K) of bilinear reads of an (s,s) map at
+    image (N,K,2) in [0,1] (x along the columns, y down the rows, texel centres at
+    (k + 0.5) / s), each of the K reads weighted by copy_weights (N,K). Taps beyond the map
+    read its edge texels, or with zero_padded weigh 0 (grid_sample's zero padding)."""
+    x = image[..., 0] * s - 0.5
+    y = image[..., 1] * s - 0.5
     x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = x - x0, y - y0
     taps, weights = [], []
-    for dy, wy in ((0, 1.0 - fy), (1, fy)):
-        for dx, wx in ((0, 1.0 - fx), (1, fx)):
-            xi = np.clip(x0 + dx, 0, s - 1).astype(np.int64)
-            yi = np.clip(y0 + dy, 0, s - 1).astype(np.int64)
-            taps.append(yi * s + xi)
-            weights.append(wx * wy)
-    taps = np.stack(taps, axis=-1)
-    copies = valid.sum(axis=1, keepdims=True)
-    weights = np.stack(weights, axis=-1) * (valid / copies)[..., None]
-    n = v2uv.shape[0]
-    return taps.reshape(n, -1), weights.reshape(n, -1)
+    for dy, wy in ((0, 1.0 - (y - y0)), (1, y - y0)):
+        for dx, wx in ((0, 1.0 - (x - x0)), (1, x - x0)):
+            xi, yi = x0 + dx, y0 + dy
+            inside = (xi >= 0) & (xi < s) & (yi >= 0) & (yi < s)
+            taps.append((np.clip(yi, 0, s - 1) * s + np.clip(xi, 0, s - 1)).astype(np.int64))
+            weights.append(np.where(inside, wx * wy, 0.0) if zero_padded else wx * wy)
+    n, k = image.shape[:2]
+    weights = np.stack(weights, axis=-1) * np.asarray(copy_weights)[..., None]
+    return np.stack(taps, axis=-1).reshape(n, 4 * k), weights.reshape(n, 4 * k)
 
 
 def to_uv(raster: UVRaster, features):

@@ -85,20 +85,21 @@ class Avatar:
         return self._frame(embedding, poses, reference, hold)
 
     def _frame(self, heights, poses, reference, hold) -> Frame:
-        if not self.config.official_conventions:
-            frame = posed_frame(self.context, poses[-1], self.features(heights, poses))
-            if reference is None:
-                return frame
-            held = freeze_extremities(frame.features, reference, self.context.extremity[self.context.observers])
-            return dataclasses.replace(frame, features=jnp.where(hold, held, frame.features))
         context = self.context
-        uv_map = self.net.apply(self.variables, context, heights, poses, method=AutoAvatar.uv_features)
-        frame = posed_frame(context, poses[-1], from_uv(context.raster, uv_map))
-        extremities = original.extremity_part(context.raster, uv_map, context.extremity)[context.observers]
-        frame = dataclasses.replace(frame, extremities=extremities)
+        extremities = None
+        if self.config.official_conventions:
+            uv_map = self.net.apply(self.variables, context, heights, poses, method=AutoAvatar.uv_features)
+            features = from_uv(context.raster, uv_map)
+            extremities = original.extremity_part(context.raster, uv_map, context.extremity)[context.observers]
+        else:
+            features = self.features(heights, poses)
+        frame = dataclasses.replace(posed_frame(context, poses[-1], features), extremities=extremities)
         if reference is None:
             return frame
-        held = frame.features - extremities + reference
+        if extremities is not None:
+            held = frame.features - extremities + reference
+        else:
+            held = freeze_extremities(frame.features, reference, context.extremity[context.observers])
         return dataclasses.replace(frame, features=jnp.where(hold, held, frame.features))
 
     def held_part(self, frame: Frame):

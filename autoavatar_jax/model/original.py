@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from autoavatar_jax.body.uv import UVLayout, UVRaster, from_uv, rasterize, to_uv
+from autoavatar_jax.body.uv import UVLayout, UVRaster, bilinear_taps, from_uv, rasterize, to_uv
 
 # The file of a run, beside its config.json, that holds a checkpoint's raster buffers and
 # observer indices (`with_assets`).
@@ -53,21 +53,10 @@ def copy_table(layout: UVLayout) -> np.ndarray:
 
 def _zero_padded_taps(uv, s: int):
     """Bilinear taps (N,4K) and weights (N,4K) of reads at uv (N,K,2) in [0,1] (u along the
-    columns, v down the rows, texel centres at (k + 0.5) / s), averaged over the K columns;
-    taps outside the map weigh 0, as grid_sample's zero padding."""
-    x = uv[..., 0] * s - 0.5
-    y = uv[..., 1] * s - 0.5
-    x0, y0 = np.floor(x), np.floor(y)
-    taps, weights = [], []
-    for dy, wy in ((0, 1.0 - (y - y0)), (1, y - y0)):
-        for dx, wx in ((0, 1.0 - (x - x0)), (1, x - x0)):
-            xi, yi = x0 + dx, y0 + dy
-            inside = (xi >= 0) & (xi < s) & (yi >= 0) & (yi < s)
-            taps.append((np.clip(yi, 0, s - 1) * s + np.clip(xi, 0, s - 1)).astype(np.int64))
-            weights.append(np.where(inside, wx * wy, 0.0))
+    columns, v down the rows), averaged over the K columns; taps outside the map weigh 0, as
+    grid_sample's zero padding."""
     n, k = uv.shape[:2]
-    taps = np.stack(taps, axis=-1).reshape(n, 4 * k)
-    weights = (np.stack(weights, axis=-1) / k).reshape(n, 4 * k)
+    taps, weights = bilinear_taps(uv, np.full((n, k), 1.0 / k), s, zero_padded=True)
     return jnp.asarray(taps, jnp.int32), jnp.asarray(weights, jnp.float32)
 
 

@@ -29,7 +29,7 @@ from autoavatar_jax.configs import get_config
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.cache import BODY_MODEL, MANIFEST, UV_LAYOUT, Cache, body_digest
 from autoavatar_jax.model.original import ASSETS
-from autoavatar_jax.official.network import to_params
+from autoavatar_jax.official.network import history_of_unet_inputs, to_params
 from autoavatar_jax.official.pth import load_state_dict
 from autoavatar_jax.runs import RunDir, TrainState, init_optimizer_state, run_record
 
@@ -109,8 +109,7 @@ def import_checkpoint(checkpoint, out, smpl_dir=None, cache=None, observers=None
         raise ValueError(f"{source} lacks the UV raster buffers {', '.join(missing)} the network was trained with")
     size = int(state["geo_fn.pix_to_v"].shape[0])
     unet_inputs = state.get("dynamics_net.unet.conv_in.conv1.weight")
-    # The UNet reads T height maps and T + 1 compressed maps of 32 channels: 33 T + 32.
-    history = 3 if unet_inputs is None else (int(unet_inputs.shape[1]) - 32) // 33
+    history = 3 if unet_inputs is None else history_of_unet_inputs(int(unet_inputs.shape[1]))
     config = get_config("paper", model=dict(uv_resolution=size, history=history, official_conventions=True))
     params = to_params(state, config.model)
     body = checkpoint_body(state, source, smpl_dir, gender)

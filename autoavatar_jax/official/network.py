@@ -26,8 +26,8 @@ from autoavatar_jax.model.autoavatar import ModelConfig
 from autoavatar_jax.model.decoder import decode, init_decoder
 from autoavatar_jax.model.unet import PoseCompressor, UNet
 
-__all__ = ["NetworkModules", "expected_shapes", "from_params", "modules", "network_keys", "to_params",
-           "unet_input_order"]
+__all__ = ["NetworkModules", "expected_shapes", "from_params", "history_of_unet_inputs", "modules", "network_keys",
+           "to_params", "unet_input_order"]
 
 POSE_CHANNELS = 92
 DERIVATIVE_CHANNELS = 98
@@ -117,6 +117,12 @@ def _paper_model(config: ModelConfig | None) -> ModelConfig:
     return config
 
 
+def history_of_unet_inputs(inputs: int, compressed: int = 32) -> int:
+    """The history T of a UNet that reads `inputs` channels: T height maps and T + 1
+    compressed maps of `compressed` channels, so inputs = (compressed + 1) T + compressed."""
+    return (inputs - compressed) // (compressed + 1)
+
+
 def unet_input_order(history: int, compressed: int = 32) -> np.ndarray:
     """order (T + C (T+1),): our UNet input channel i is the original's channel order[i].
     Ours: T height channels, the pose's C, the T derivatives' C each (oldest first); the
@@ -192,9 +198,7 @@ def from_params(params: dict) -> dict[str, np.ndarray]:
     tree = params["params"]
     inputs = _at(tree, ("unet", "in_block", "conv1", "conv", "kernel")).shape[2]
     compressed = _at(tree, ("pose_compressor", "block", "skip", "kernel")).shape[3]
-    # The UNet reads T height channels and T + 1 compressed maps.
-    history = (inputs - compressed) // (compressed + 1)
-    inverse = np.argsort(unet_input_order(history, compressed))
+    inverse = np.argsort(unet_input_order(history_of_unet_inputs(inputs, compressed), compressed))
     state = {}
     for tensor in TENSORS:
         value = _LAYOUTS[tensor.layout][1](np.asarray(_at(tree, tensor.path), np.float32))
