@@ -91,19 +91,40 @@ def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0) -
     return jax.vmap(step)(inputs.poses, inputs.history)
 
 
+# The most starts one compiled rollout takes; more roll out in chunks of this many.
+ROLLOUT_CHUNK = 16
+
+
+def start_bucket(count: int, devices: int = 1) -> int:
+    """How many starts the rollout of `count` starts is compiled for: the next power of two,
+    at most ROLLOUT_CHUNK, made a multiple of `devices`. Padding to these few sizes keeps one
+    compiled rollout per method over sequences with different numbers of starts."""
+    if count < 1:
+        raise ValueError(f"a rollout needs at least one start, got {count}")
+    bucket = min(1 << (count - 1).bit_length(), ROLLOUT_CHUNK)
+    return -(-bucket // devices) * devices
+
+
 def sharded_rollouts(avatar: Avatar, inputs: RolloutInputs, mesh: Mesh | None = None,
                      warm_bracket: float = 0.0) -> Rollout:
-    """`rollouts` with the S starts split over the devices of a `sharding.data_mesh` (padded to a
-    multiple of them with copies of the last start, which are dropped again); the result on
-    the mesh's first device, where meshing and the metrics read it."""
-    if mesh is None or mesh.size == 1:
-        return rollouts(avatar, inputs, warm_bracket)
+    """`rollouts` of S starts padded to `start_bucket`'s size with copies of the last start
+    (dropped again) and run in chunks of that size, each split over the devices of a
+    `sharding.data_mesh`; the result on the first device, where meshing and the metrics read
+    it. Every start's rollout is its own, so the padding changes no result."""
+    devices = 1 if mesh is None else mesh.size
     count = inputs.poses.shape[0]
-    pad = (-count) % mesh.size
+    bucket = start_bucket(count, devices)
+    pad = (-count) % bucket
     padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), inputs)
-    result = rollouts(replicate(avatar, mesh), shard_leading(padded, mesh), warm_bracket)
-    first = jax.tree_util.tree_map(lambda x: x[:count], result)
-    return jax.device_put(first, mesh.devices.flat[0])
+    if devices > 1:
+        avatar = replicate(avatar, mesh)
+    chunks = []
+    for first in range(0, count + pad, bucket):
+        chunk = jax.tree_util.tree_map(lambda x: x[first : first + bucket], padded)
+        chunks.append(rollouts(avatar, chunk if devices == 1 else shard_leading(chunk, mesh), warm_bracket))
+    if devices > 1:
+        chunks = jax.device_put(chunks, mesh.devices.flat[0])
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:count], *chunks)
 
 
 def frame_at(result: Rollout, start: int, step: int) -> Frame:
