@@ -43,20 +43,35 @@ class DataConfig:
     crop_margin_m, quadric-decimated to about decimation_vertices vertices and stripped of
     fragments farther than outlier_distance_m from the body; each frame keeps a pool of `points`
     surface points (stage 1 draws 10000 a step, so the paper's pool of 20000 lets draws differ).
-    frames caps the built-in synthetic subject's sequences (None: full length); real data is
-    always read whole."""
+    frames caps the built-in synthetic subject's sequences (None: full length) and sequences
+    names the ones it makes (None: all of DFaust's; the held-out ones of the paper's split are
+    always among them); real data is always read whole."""
 
     crop_margin_m: float = 0.1
     outlier_distance_m: float = 0.1
     decimation_vertices: int = 10000
     points: int = 20000
     frames: int | None = None
+    sequences: tuple[str, ...] | None = None
 
     def __post_init__(self):
         if self.points < 1 or self.decimation_vertices < 4:
             raise ValueError(f"data.points and data.decimation_vertices must be positive, got {self}")
         if self.frames is not None and self.frames < 1:
             raise ValueError(f"data.frames must be a positive number of frames or None, got {self.frames}")
+        if self.sequences is not None:
+            from autoavatar_jax.data.formats import DFAUST_SEQUENCES, held_out_sequences
+
+            sequences = tuple(str(name) for name in self.sequences)
+            unknown = [name for name in sequences if name not in DFAUST_SEQUENCES]
+            if unknown:
+                raise ValueError(f"data.sequences: unknown DFaust sequence(s) {', '.join(unknown)}; valid: "
+                                 f"{', '.join(DFAUST_SEQUENCES)}")
+            missing = [name for name in held_out_sequences("90001") if name not in sequences]
+            if missing:
+                raise ValueError(f"data.sequences must hold the evaluation's held-out sequences; "
+                                 f"{', '.join(missing)} missing")
+            object.__setattr__(self, "sequences", sequences)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,10 +250,11 @@ def _merged(base: dict, changes: dict) -> dict:
 # A first run of every stage in minutes: the quick preset with every size cut down, its
 # training settings otherwise kept, so that it exercises the quick preset's code paths.
 PRESETS["smoke"] = _merged(PRESETS["quick"], {
-    "data": dict(points=1024, frames=32),
+    "data": dict(points=1024, frames=32, sequences=("jumping_jacks", "light_hopping_loose", "shake_hips",
+                                                    "chicken_wings", "running_on_spot", "one_leg_jump")),
     "model": dict(uv_resolution=32),
     "train": dict(stage1_steps=40, stage2_steps=8, stage1_points=(256, 256, 64), stage2_points=(128, 128, 64),
-                  checkpoint_every=8, log_every=8),
+                  checkpoint_every=16, log_every=8),
     "evaluation": dict(mesh_resolution=32, steps=(1, 2, 4), every=8, embedding_steps=20,
                        embedding_points=(128, 128, 64)),
 })
@@ -332,6 +348,8 @@ def _parse_value(text: str, kind, optional: bool, path: str):
             return words[text.strip().lower()]
         if kind in (int, float, str):
             return kind(text)
+        if typing.get_args(kind) == (str, Ellipsis):
+            return tuple(item.strip() for item in text.split(","))
         if kind is tuple or typing.get_origin(kind) is tuple:
             return tuple(int(item) if item.strip().lstrip("-").isdigit() else float(item)
                          for item in text.split(","))

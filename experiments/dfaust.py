@@ -143,7 +143,7 @@ def _record(subject: str, data_root: Path | None, config: ExperimentConfig) -> d
 _WHERE = ("subject", "data_root")
 _TRAINED = tuple(f"config.{section}" for section in TRAINED_SECTIONS)
 INPUTS = {
-    "data": (*_WHERE, "config.data.frames"),
+    "data": (*_WHERE, "config.data.frames", "config.data.sequences"),
     "cache": (*_WHERE, "config.data", "config.model.h_min", "config.model.h_max"),
     "train": (*_WHERE, *_TRAINED),
     "eval": (*_WHERE, *_TRAINED, "config.evaluation"),
@@ -271,7 +271,8 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     if args.data_root is None:
         data_root = out / "data"
         print(f"[1/{NUM_STAGES}] 4D data: synthetic subject {subject} in {data_root}", flush=True)
-        summary = generate_subject(data_root, frames=config.data.frames, show_progress=show)
+        summary = generate_subject(data_root, frames=config.data.frames, sequences=config.data.sequences,
+                                   show_progress=show)
         for name, s in summary["sequences"].items():
             print(f"      {name:22s} {s['frames']:4d} frames, soft tissue peak {s['dynamic_peak_mm']:4.1f} mm")
     else:

@@ -103,6 +103,21 @@ def test_the_smoke_preset_is_the_quick_one_cut_down():
     same = ("learning_rate", "finetune_learning_rate", "rollout", "perturbation_sigma", "loss_weights")
     assert all(getattr(smoke.train, name) == getattr(quick.train, name) for name in same)
     assert smoke.train.total_steps < quick.train.total_steps and smoke.evaluation.horizon == 4
+    assert quick.data.sequences is None and len(smoke.data.sequences) == 6
+
+
+def test_the_synthetic_sequences_are_named_and_keep_the_held_out_ones():
+    wanted = "jumping_jacks, chicken_wings,running_on_spot,one_leg_jump"
+    settings = parse_overrides([f"data.sequences={wanted}"])
+    assert settings == {"data": {"sequences": ("jumping_jacks", "chicken_wings", "running_on_spot", "one_leg_jump")}}
+    assert get_config("smoke", settings).data.sequences == settings["data"]["sequences"]
+    with pytest.raises(ValueError, match="running_on_spot, one_leg_jump missing"):
+        get_config("smoke", parse_overrides(["data.sequences=jumping_jacks,chicken_wings"]))
+    with pytest.raises(ValueError, match="unknown DFaust sequence.s. jumping_jack;"):
+        get_config("smoke", parse_overrides(["data.sequences=jumping_jack,chicken_wings,running_on_spot,one_leg_jump"]))
+    recorded = get_config("smoke").to_json()
+    assert configs.config_from_json(recorded).data.sequences == get_config("smoke").data.sequences
+    assert stale(recorded, get_config("smoke", settings).to_json(), ["data"]) != []
 
 
 def test_stale_names_the_differing_fields_of_the_given_sections_only():

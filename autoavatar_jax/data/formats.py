@@ -553,6 +553,15 @@ _PAPER_SPLITS = {
 }
 
 
+def held_out_sequences(subject) -> tuple[str, ...]:
+    """The sequences a known subject's paper split holds out (interpolation, then
+    extrapolation); a ValueError names an unknown subject."""
+    if str(subject) not in _PAPER_SPLITS:
+        raise ValueError(f"no paper split for subject '{subject}'; known subjects: {', '.join(_PAPER_SPLITS)}")
+    held_out = _PAPER_SPLITS[str(subject)]
+    return (*held_out.interpolation, *held_out.extrapolation)
+
+
 def _sequence_list(sequences: Iterable) -> list[Sequence]:
     sequences = list(sequences)
     for s in sequences:
