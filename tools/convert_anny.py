@@ -160,13 +160,19 @@ def body_component(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation (3,3) taking direction a to direction b."""
+    """The smallest rotation (3,3) taking direction a to direction b; for opposite directions,
+    a half turn about an axis perpendicular to a (every such axis is as small)."""
     a = a / np.linalg.norm(a)
     b = b / np.linalg.norm(b)
     axis = np.cross(a, b)
     s, c = np.linalg.norm(axis), float(a @ b)
-    if s < 1e-12:
+    if s < 1e-12 and c > 0:
         return np.eye(3)
+    if s < 1e-12:
+        # The cross product with the basis direction least along a is far from zero.
+        perpendicular = np.cross(a, np.eye(3)[np.argmin(np.abs(a))])
+        k = perpendicular / np.linalg.norm(perpendicular)
+        return 2.0 * np.outer(k, k) - np.eye(3)
     k = axis / s
     cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + s * cross + (1 - c) * cross @ cross
