@@ -14,7 +14,15 @@ from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.body.observers import extremity_mask
 from autoavatar_jax.data import formats, synthetic4d
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
-from autoavatar_jax.data.softtissue import default_regions, deform, simulate, soft_vertices
+from autoavatar_jax.data.softtissue import (
+    J,
+    default_regions,
+    deform,
+    joint_frames,
+    simulate,
+    soft_vertices,
+    static_bulges,
+)
 from autoavatar_jax.data.synthetic4d import (
     CaptureSettings,
     error_budget,
@@ -179,6 +187,114 @@ def test_dynamics_depend_on_history_and_move_along_the_normals(small_body):
     normals = np.asarray(vertex_normals(jnp.asarray(static_only), model.faces))
     along = np.abs(np.einsum("na,na->n", displacement, normals))
     assert along.sum() > 0.95 * np.linalg.norm(displacement, axis=1).sum()
+
+
+def _falling_then_standing(frames: int, stop: int, speed: float, root_rotation=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Poses (frames,75) of a rigid body falling at `speed` (m/s) from the first frame, at rest
+    from frame `stop` on: a landing, its acceleration upwards at the stop and zero elsewhere."""
+    poses = np.zeros((frames, 75))
+    poses[:, 1] = -speed * np.minimum(np.arange(frames), stop) / 60.0
+    poses[:, 3:6] = root_rotation
+    return poses
+
+
+def test_a_landing_bulges_the_soft_regions_outwards_first(small_body):
+    """Tissue lags behind its bone: while the body falls at a steady speed nothing bulges, and
+    when it stops the flesh goes on down, which every region's lag direction (all point down)
+    shows as an outward bulge, along the surface's outward normals."""
+    model, _ = small_body
+    stop = 30
+    tissue = simulate(model, _falling_then_standing(45, stop, 0.5))
+    displacement = tissue["region_displacement"]
+    assert np.abs(displacement[: stop - 2]).max() < 1e-6
+    first_lobe = displacement[stop + 1 : stop + 6]
+    assert np.all(first_lobe > 0) and first_lobe.max() > 0.005, first_lobe
+    # Outward by the mesh's own normals (trimesh's, not the generator's), wherever the bulge is.
+    outward = trimesh.Trimesh(np.asarray(model.v_template), np.asarray(model.faces), process=False).vertex_normals
+    frame = stop + 4
+    moved = np.abs(tissue["dynamic"][frame]) > 1e-4
+    assert moved.sum() > 100 and np.all(tissue["dynamic"][frame][moved] > 0)
+    assert np.all(np.einsum("na,na->n", tissue["offsets"][frame][moved], outward[moved]) > 0)
+
+
+def test_the_lag_is_read_in_the_bones_frame(small_body):
+    """The body on its side (turned 90 degrees about z: its +x points up) lands the same way:
+    in the bones' frame the landing's upward acceleration is along +x, so the left thigh (lag
+    direction to the body's left) is pulled in first and the right one out; the belly's lag
+    direction (down and forward) is across the acceleration and it stays still."""
+    model, _ = small_body
+    regions = [region.name for region in default_regions()]
+    stop = 30
+    poses = _falling_then_standing(45, stop, 0.5, root_rotation=(0.0, 0.0, np.pi / 2))
+    displacement = simulate(model, poses)["region_displacement"]
+    first_lobe = displacement[stop + 1 : stop + 6]
+    assert np.all(first_lobe[:, regions.index("left_thigh")] < -1e-3)
+    assert np.all(first_lobe[:, regions.index("right_thigh")] > 1e-3)
+    assert np.abs(displacement[:, regions.index("belly")]).max() < 1e-6
+
+
+def test_after_a_landing_each_region_rings_at_its_frequency_and_damping(small_body):
+    """After a small landing (bulges well under the saturation) each region oscillates freely:
+    x[k+1] = a x[k] + b x[k-1] with b = -exp(-2 zeta omega dt) and a = 2 sqrt(-b) cos(omega_d dt),
+    omega_d = omega sqrt(1 - zeta^2), for every exact discretisation of a damped oscillator. The
+    two coefficients, fitted by least squares, give back each region's frequency and damping."""
+    model, _ = small_body
+    stop, dt = 10, 1.0 / 60.0
+    displacement = simulate(model, _falling_then_standing(64, stop, 0.02))["region_displacement"].astype(np.float64)
+    for region, x in zip(default_regions(), displacement.T):
+        free = x[stop + 3 :]  # the stop's acceleration is spread over the frames around it
+        assert np.abs(free).max() > 1e-4
+        (a, b), *_ = np.linalg.lstsq(np.stack([free[1:-1], free[:-2]], axis=1), free[2:], rcond=None)
+        decay = -np.log(-b) / (2 * dt)
+        damped = np.arccos(a / (2 * np.sqrt(-b))) / dt
+        omega = np.hypot(damped, decay)
+        assert omega / (2 * np.pi) == pytest.approx(region.frequency, rel=2e-3), region.name
+        assert decay / omega == pytest.approx(region.damping, rel=2e-3), region.name
+
+
+def test_the_static_bulges_grow_outwards_under_the_documented_flexions(small_body):
+    """Bending forward bulges the belly, flexing a hip its thigh, bending an elbow its upper arm,
+    outwards, by the documented few millimetres a radian; the opposite rotations (bending back,
+    extending the hip) do not. The rotations are the ones that move the head and the knee forward
+    on the body (+z)."""
+    model, _ = small_body
+    regions = default_regions()
+    names = [region.name for region in regions]
+    poses = np.zeros((3, 75))
+    rotations = poses[:, 3:].reshape(3, 24, 3)  # a view: writes go into poses
+    rotations[1, J["spine1"], 0], rotations[1, J["spine2"], 0] = 0.2, 0.1
+    rotations[1, J["left_hip"], 0], rotations[1, J["right_hip"], 0] = -0.5, 0.5
+    rotations[1, J["left_elbow"]] = (0.0, 0.6, 0.8)
+    rotations[2] = -rotations[1]
+    frames = joint_frames(model, poses)
+    assert frames[1, J["head"], 2, 3] > frames[0, J["head"], 2, 3] + 0.05
+    assert frames[1, J["left_knee"], 2, 3] > frames[0, J["left_knee"], 2, 3] + 0.05
+    expected = np.zeros((3, len(regions)))
+    expected[1, names.index("belly")] = 0.008 * 0.3
+    expected[1, names.index("left_thigh")] = 0.004 * 0.5
+    expected[2, names.index("right_thigh")] = 0.004 * 0.5
+    expected[1:, names.index("left_upper_arm")] = 0.003
+    np.testing.assert_allclose(static_bulges(poses, regions), expected, atol=1e-9)
+    # Held still, the bent pose has no dynamic part: its offsets are the static part alone.
+    tissue = simulate(model, np.repeat(poses[1:2], 3, axis=0))
+    outward = trimesh.Trimesh(np.asarray(model.v_template), np.asarray(model.faces), process=False).vertex_normals
+    bulging = tissue["static"][-1] > 1e-4
+    assert bulging.sum() > 100 and tissue["static"].min() >= 0.0
+    assert np.all(np.einsum("na,na->n", tissue["offsets"][-1][bulging], outward[bulging]) > 0)
+
+
+def test_the_offsets_are_in_the_rest_pose_and_turn_with_the_body(small_body):
+    """A surface is lbs(template + offsets): with the root alone turned and moved the body is
+    rigid, so the offsets' share of every vertex's position is the offsets turned by the root
+    about the rest pelvis joint, which the offsets move too (by its regressor's average)."""
+    model, _ = small_body
+    turn = Rotation.from_rotvec([0.3, -1.1, 0.5])
+    poses = np.zeros((1, 75))
+    poses[0, :3], poses[0, 3:6] = (0.1, 0.2, -0.3), turn.as_rotvec()
+    offsets = 0.01 * np.random.default_rng(0).normal(size=(1, model.num_vertices, 3))
+    moved = deform(model, poses, offsets) - deform(model, poses, np.zeros_like(offsets))
+    pelvis_shift = np.asarray(model.J_regressor)[J["pelvis"]] @ offsets[0]
+    np.testing.assert_allclose(moved[0], turn.apply(offsets[0] - pelvis_shift) + pelvis_shift, atol=2e-6)
 
 
 def test_soft_tissue_amplitudes_and_parameters(synthetic):
