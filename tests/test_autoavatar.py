@@ -15,6 +15,7 @@ from autoavatar_jax.model.autoavatar import METHODS, AutoAvatar, ModelConfig, bu
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.decoder import decode, init_decoder, neighbour_geometry
 from autoavatar_jax.model.frame import frame_neighbours, frame_sdf, freeze_extremities, posed_frame
+from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.model.latent import LATENT_METHODS
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
 from autoavatar_jax.runs import EARLIER_DECODER_NAMES, Checkpoints, TrainState
@@ -328,19 +329,23 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
     body: re-encoding their SDFs gives back the latest heights (0 where none was found, the
     body) and zero. A 2 cm blend's tangent planes miss by millimetres, outwards, and need the
     calibration for it; the default blend is close to the nearest plane, whose observer lies
-    on the surface, so the re-encoding is close without it."""
+    on the surface, so the re-encoding is close without it. The lines without a crossing (at
+    h_min, or inside throughout: in the last sample interval) hold the body, line by line."""
     model, layout = small_body
     n = model.num_vertices
-    # A smooth offset field, with one region (the top tenth of the body) without a crossing.
+    # A smooth offset field, with two regions without a crossing: the top tenth of the body at
+    # h_min, the bottom twentieth inside throughout.
     up = model.v_template[:, 1]
+    top, bottom = up > jnp.percentile(up, 90), up < jnp.percentile(up, 5)
     smooth = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
     parameters = {}  # the blend width is no parameter: one initialisation a method
     for width in (Additions().prior_width, 0.02):
         config = ModelConfig(uv_resolution=16, additions=Additions(prior_width=width))
+        assert not crossed(0.07, config.h_min, config.h_max)
         context = build_context(model, layout, config)
-        latest = jnp.where(up > jnp.percentile(up, 90), config.h_min, smooth)
+        latest = jnp.where(top, config.h_min, jnp.where(bottom, 0.07, smooth))
         heights = jnp.zeros((config.history, n)).at[-1].set(latest)
-        expected = {"ours": jnp.where(latest > config.h_min, latest, 0.0), "pose_dpose": jnp.zeros(n)}
+        expected = {"ours": jnp.where(top | bottom, 0.0, latest), "pose_dpose": jnp.zeros(n)}
         poses = jnp.zeros((config.pose_frames, 75))
         # The bias is the body's, whatever the method: the wide blend's calibration is checked once.
         methods = ("ours",) if width == 0.02 else tuple(expected)
@@ -351,15 +356,21 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
                 net = AutoAvatar(method_config)
                 parameters[method] = jax.jit(net.init)(jax.random.key(0), context, heights, poses)
             uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
-            error, error_uncalibrated = (
-                np.median(np.abs(np.asarray(_reencode(method_config, parameters[method], c, heights, poses) - target)))
-                for c in (context, uncalibrated))
+            reencoded, reencoded_uncalibrated = (np.asarray(_reencode(method_config, parameters[method], c, heights,
+                                                                      poses)) for c in (context, uncalibrated))
+            error, error_uncalibrated = (np.median(np.abs(r - target)) for r in (reencoded, reencoded_uncalibrated))
             assert error < 1e-3, (width, method, error)
             if width == 0.02:
                 assert float(jnp.mean(context.prior_bias[0])) > 2e-3
                 assert error / error_uncalibrated < 0.4, (error, error_uncalibrated)
             else:
                 assert error_uncalibrated < 1e-3, (method, error_uncalibrated)
+            if method == "ours":
+                # Every line of both regions re-encodes as where the history holds the body (0).
+                body_there = heights.at[-1].set(target)
+                held_body = np.asarray(_reencode(method_config, parameters[method], context, body_there, poses))
+                without = np.asarray(top | bottom)
+                np.testing.assert_allclose(reencoded[without], held_body[without], atol=1e-6)
 
 
 def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context16, small_body, prior_model):
