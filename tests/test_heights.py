@@ -124,6 +124,30 @@ def test_warm_bracket_equals_the_full_bracket_and_falls_back_where_the_guess_mis
     np.testing.assert_allclose(np.asarray(h), truth, atol=1e-6)
 
 
+def test_warm_bracket_follows_a_surface_that_moved_further_than_its_half_width():
+    """Every line crosses a plane of its own, x = c_i (line i at y = i, along +x), guessed at
+    the frame before's 1 cm: where the plane moved out by more than the 5 mm half-width the
+    guess undershoots (both bracket ends inside), where it moved in by more it overshoots (both
+    outside), and the full bracket must take over. Every height is its plane's offset c_i."""
+    guess_height, half_width = 0.01, 0.005
+    moved = np.array([0.012, 0.03, 0.065, -0.012, -0.025, 0.003, -0.004, 0.0, 0.0049, -0.0049])
+    planes = jnp.asarray(guess_height + moved, jnp.float32)
+    v = jnp.zeros((len(moved), 3)).at[:, 1].set(jnp.arange(len(moved), dtype=jnp.float32))
+    n = jnp.tile(jnp.array([[1.0, 0.0, 0.0]]), (len(moved), 1))
+    guess = jnp.full(len(moved), guess_height, jnp.float32)
+
+    @jax.jit
+    def warm(planes):
+        def sdf(p):
+            return p[:, 0] - planes[jnp.round(p[:, 1]).astype(jnp.int32)]
+
+        return signed_heights(sdf, v, n, guess=guess, guess_half_width=half_width, return_mask=True)
+
+    heights, found = warm(planes)
+    assert bool(found.all())
+    np.testing.assert_allclose(np.asarray(heights), np.asarray(planes), atol=1e-6)
+
+
 def test_warm_bracket_evaluates_two_points_a_line_and_the_full_bracket_only_where_the_guess_misses():
     v, n, guess, _ = _warm_case()
     evaluated = []
