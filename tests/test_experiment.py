@@ -274,6 +274,23 @@ def test_scoring_refuses_a_run_trained_with_another_configuration(tiny_experimen
         dfaust._evaluate_method(cache, tiny_experiment, other, scan_fractions=None, show=False)
 
 
+def _stand_in_experiment(out, config, ledger=True):
+    """OUT as an experiment of config with 'ours' leaves it, each artefact an empty stand-in,
+    experiment.json with the artefacts' records (ledger) or, as before those were kept, without."""
+    made = dfaust.artefacts("90001", None, config, ["ours"])
+    for name in made:
+        for path in dfaust._paths(out, name):
+            if path.suffix:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text("{}")
+            else:
+                path.mkdir(parents=True, exist_ok=True)
+    record = dfaust._record("90001", None, config)
+    if ledger:
+        record["artefacts"] = {name: entry[1] for name, entry in made.items()}
+    files.write_json(out / "experiment.json", record)
+
+
 def test_force_remakes_exactly_the_stale_artefacts(tmp_path, capsys):
     from autoavatar_jax.configs import get_config, parse_overrides
 
@@ -283,18 +300,7 @@ def test_force_remakes_exactly_the_stale_artefacts(tmp_path, capsys):
                "evaluation body": 5.0, "evaluation hold": 6.0, "report": 7.0}
 
     def made_with(config, ledger=True):
-        made = dfaust.artefacts("90001", None, config, ["ours"])
-        for name in made:
-            for path in dfaust._paths(out, name):
-                if path.suffix:
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    path.write_text("{}")
-                else:
-                    path.mkdir(parents=True, exist_ok=True)
-        record = dfaust._record("90001", None, config)
-        if ledger:
-            record["artefacts"] = {name: entry[1] for name, entry in made.items()}
-        files.write_json(out / "experiment.json", record)
+        _stand_in_experiment(out, config, ledger)
         files.write_json(out / "timings.json", timings)
 
     def changed(*assignments):
@@ -335,6 +341,34 @@ def test_force_remakes_exactly_the_stale_artefacts(tmp_path, capsys):
     # An experiment.json of before the artefacts' records: each artefact was made from it.
     made_with(config, ledger=False)
     assert set(dfaust.stale_artefacts(out, changed("train.stage1_steps=100"), ["ours"])) == {"train/ours", "eval/ours"}
+
+
+def test_every_data_and_evaluation_field_makes_stale_what_reads_it(tmp_path):
+    """Each field of the data section, changed alone, makes the cache, the training and every
+    evaluation stale (the synthetic data too for its length, the only field it reads); each
+    field of the evaluation section the evaluations only. (The report is written anew by
+    every run, from the evaluations.)"""
+    from autoavatar_jax.configs import DataConfig, EvaluationConfig, get_config
+
+    changes = {
+        "data": dict(crop_margin_m=0.2, outlier_distance_m=0.2, decimation_vertices=5000, points=512, frames=20),
+        "evaluation": dict(mesh_resolution=64, start_resolution=8, mesh_margin=0.2, lipschitz=2.0, steps=(1, 2),
+                           every=10, cube_points=20, cube_size=0.1, seed=1, warm_bracket=0.0, embedding_steps=10,
+                           embedding_learning_rate=2e-3, embedding_points=(64, 64, 32)),
+    }
+    assert set(changes["data"]) == {field.name for field in dataclasses.fields(DataConfig)}
+    assert set(changes["evaluation"]) == {field.name for field in dataclasses.fields(EvaluationConfig)}
+    config = get_config("smoke")
+    _stand_in_experiment(tmp_path, config)
+    evaluations = {"eval/body", "eval/hold", "eval/ours"}
+    remade = {"data": {"cache-smoke", "train/ours"} | evaluations, "evaluation": evaluations}
+    for section, fields in changes.items():
+        for field, value in fields.items():
+            changed = get_config("smoke", {section: {field: value}})
+            assert getattr(getattr(changed, section), field) != getattr(getattr(config, section), field)
+            stale = dfaust.stale_artefacts(tmp_path, dfaust.artefacts("90001", None, changed, ["ours"]), ["ours"])
+            expected = remade[section] | ({"data"} if field == "frames" else set())
+            assert set(stale) == expected, (section, field, sorted(stale))
 
 
 def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, tiny_subject, experiment_args,
