@@ -1,6 +1,7 @@
 import dataclasses
 import functools
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,11 +11,11 @@ from scipy.spatial.transform import Rotation
 
 from autoavatar_jax.body.model import lbs, vertex_normals
 from autoavatar_jax.configs import DEPARTURES_FROM_ORIGINAL, config_from_json, get_config
-from autoavatar_jax.model.additions import RETENTION_SLOPE, Additions, body_distance
+from autoavatar_jax.model.additions import PRIOR_CALIBRATION_HEIGHT, RETENTION_SLOPE, Additions, body_distance
 from autoavatar_jax.model.autoavatar import METHODS, AutoAvatar, ModelConfig, build_context
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.decoder import decode, init_decoder, neighbour_geometry
-from autoavatar_jax.model.frame import frame_neighbours, frame_sdf, freeze_extremities, posed_frame
+from autoavatar_jax.model.frame import frame_geometry, frame_neighbours, frame_sdf, freeze_extremities, posed_frame
 from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.model.latent import LATENT_METHODS
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
@@ -399,6 +400,113 @@ def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context
 
     with pytest.raises(ValueError, match="learned_retention .* needs body_prior=True"):
         Additions(body_prior=False, learned_retention=True)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _features_of_an_untrained_unet(config, params, context, heights, poses):
+    """`AutoAvatar.features` of config with the UNet's output replaced by the zeros an untrained
+    UNet writes (its output convolution starts at zero), and the UV maps (T,S,S,98) that the
+    derivative compressor read on their way into the UNet: every input and addition of the
+    model, without compiling a UNet."""
+    read = {}
+
+    def untrained_unet(next_fun, args, kwargs, call):
+        if call.method_name == "__call__" and call.module.name == "unet":
+            return jnp.zeros(args[0].shape[:-1] + (config.unet_output_channels,))
+        if call.method_name == "__call__" and call.module.name == "derivative_compressor":
+            read["derivatives"] = args[0]
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(untrained_unet):
+        features = AutoAvatar(config).apply(params, context, heights, poses, method=AutoAvatar.features)
+    return features, read["derivatives"]
+
+
+def test_the_derivative_scale_scales_the_motion_the_unet_reads(context16, small_body, prior_model):
+    """model.additions.derivative_scale reaches the model: the pose derivatives' UV maps that
+    the derivative compressor reads on the way into the UNet have their motion parts (vector
+    parts of the relative quaternions, the root's derivative) multiplied by it, their real
+    parts (each joint's influence, times a w near 1) unchanged."""
+    model, _ = small_body
+    config, _, params = prior_model
+    heights = jnp.zeros((config.history, model.num_vertices))
+    poses = 0.1 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
+    paper, scaled = (np.asarray(_features_of_an_untrained_unet(c, params, context16, heights, poses)[1])
+                     for c in (config, with_additions(config, derivative_scale=60.0)))
+    real = np.arange(0, 92, 4)
+    motion = np.setdiff1d(np.arange(98), real)
+    assert paper.shape[-1] == 98 and np.abs(paper[..., motion]).max() > 1e-2
+    np.testing.assert_allclose(scaled[..., real], paper[..., real], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(scaled[..., motion], 60.0 * paper[..., motion], rtol=1e-4, atol=1e-6)
+
+
+def test_the_height_range_decides_which_latest_heights_the_prior_holds(context16, small_body, prior_model):
+    """model.h_min and h_max reach the body prior: a latest height is held where it is a
+    crossing, inside (h_min, h_max - one of the 4 sample intervals), and the body (0) is held
+    elsewhere; widening the range holds lines that the paper's range has no crossing on. The
+    features' offset channel against the calibration's linear correction, in numpy."""
+    model, _ = small_body
+    config, _, params = prior_model
+    n = model.num_vertices
+    latest = np.resize(np.float32([-0.025, -0.02, 0.01, 0.06, 0.075]), n)
+    heights = jnp.zeros((config.history, n)).at[-1].set(latest)
+    poses = jnp.zeros((config.pose_frames, 75))
+    at_zero, at_calibration = np.asarray(context16.prior_bias)
+    held_count = []
+    for h_min, h_max in ((-0.02, 0.08), (-0.03, 0.1)):
+        ranged = dataclasses.replace(config, h_min=h_min, h_max=h_max)
+        features = np.asarray(_features_of_an_untrained_unet(ranged, params, context16, heights, poses)[0])
+        held = np.where((latest > h_min) & (latest < h_max - (h_max - h_min) / 4), latest, 0.0)
+        bias = at_zero + (at_calibration - at_zero) * held / PRIOR_CALIBRATION_HEIGHT
+        np.testing.assert_allclose(features[:, -1], held - bias, atol=1e-6)
+        held_count.append(np.count_nonzero(held))
+    assert held_count[1] > 3 * held_count[0] > 0, held_count
+
+
+def _blended_planes(distance, cosine, offsets, width, growth):
+    """The body prior's documented blend in numpy: the neighbours' tangent-plane distances d c
+    less their offsets, weighted by softmax(-(d - d_0)^2 / (width + growth d_0)^2)."""
+    nearest = distance[:, :1]
+    logits = -((distance - nearest) ** 2) / (width + growth * nearest) ** 2
+    weights = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return np.sum(weights * (distance * cosine - offsets), axis=1) / weights.sum(axis=1)
+
+
+def test_the_sdf_reads_the_configured_neighbours_and_prior_blend(context16, small_body, prior_model):
+    """Untrained (the decoder's output layer starts at zero), the SDF is the body prior alone:
+    with model.neighbours = 1 the distance to the nearest observer's tangent plane (found here
+    with a k-d tree), less that observer's offset; with the default 20 neighbours their planes
+    blended over model.additions.prior_width + prior_width_growth d_0, as configured."""
+    model, _ = small_body
+    config, _, params = prior_model
+    n = model.num_vertices
+    features = np.zeros((n, config.feature_width), np.float32)
+    features[:, -1] = 0.004 * (1.0 + np.sin(7.0 * np.asarray(model.v_template[:, 1])))
+    away = jnp.asarray(np.repeat([0.002, 0.01, 0.03, 0.06], n // 4 + 1)[:n:10, None], jnp.float32)
+    nearest = dataclasses.replace(config, neighbours=1)
+    blends = ((0.005, 0.1), (0.02, 0.0), (0.005, 0.5))
+    configs = (nearest, *(with_additions(config, prior_width=w, prior_width_growth=g) for w, g in blends))
+
+    @jax.jit
+    def frame_and_sdfs(features):
+        frame = posed_frame(context16, jnp.zeros(75), features)
+        points = frame.vertices[::10] + away * frame.normals[::10]
+        indices = frame_neighbours(frame, points, config.neighbours)
+        geometry = (*frame_geometry(frame, points, indices), frame.features[indices][..., -1])
+        return frame, points, [Avatar(params, context16, c).sdf(frame, points) for c in configs], geometry
+
+    frame, points, (one, *blended), geometry = frame_and_sdfs(jnp.asarray(features))
+    root = np.asarray(frame.joint_frames[0])
+    local = (np.asarray(points) - root[:3, 3]) @ root[:3, :3]
+    observers, observer_normals = np.asarray(frame.observers), np.asarray(frame.observer_normals)
+    closest = scipy.spatial.cKDTree(observers).query(local)[1]
+    plane = np.einsum("pa,pa->p", local - observers[closest], observer_normals[closest])
+    np.testing.assert_allclose(one, plane - np.asarray(frame.features)[closest, -1], atol=1e-6)
+    geometry = [np.asarray(g, np.float64) for g in geometry]
+    for (width, growth), sdf in zip(blends, blended):
+        np.testing.assert_allclose(sdf, _blended_planes(*geometry, width, growth), atol=1e-6)
+    # The blends are apart at these points: the test sees each option.
+    assert np.abs(blended[0] - blended[1]).max() > 1e-3 and np.abs(blended[0] - blended[2]).max() > 1e-3
 
 
 def test_a_run_record_written_before_the_additions_nested_loads():
