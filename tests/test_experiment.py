@@ -351,7 +351,8 @@ def test_every_data_and_evaluation_field_makes_stale_what_reads_it(tmp_path):
     from autoavatar_jax.configs import DataConfig, EvaluationConfig, get_config
 
     changes = {
-        "data": dict(crop_margin_m=0.2, outlier_distance_m=0.2, decimation_vertices=5000, points=512, frames=20),
+        "data": dict(crop_margin_m=0.2, outlier_distance_m=0.2, decimation_vertices=5000, points=512, frames=20,
+                     sequences=("jumping_jacks", "chicken_wings", "running_on_spot", "one_leg_jump")),
         "evaluation": dict(mesh_resolution=64, start_resolution=8, mesh_margin=0.2, lipschitz=2.0, steps=(1, 2),
                            every=10, cube_points=20, cube_size=0.1, seed=1, warm_bracket=0.0, embedding_steps=10,
                            embedding_learning_rate=2e-3, embedding_points=(64, 64, 32)),
@@ -367,7 +368,7 @@ def test_every_data_and_evaluation_field_makes_stale_what_reads_it(tmp_path):
             changed = get_config("smoke", {section: {field: value}})
             assert getattr(getattr(changed, section), field) != getattr(getattr(config, section), field)
             stale = dfaust.stale_artefacts(tmp_path, dfaust.artefacts("90001", None, changed, ["ours"]), ["ours"])
-            expected = remade[section] | ({"data"} if field == "frames" else set())
+            expected = remade[section] | ({"data"} if field in ("frames", "sequences") else set())
             assert set(stale) == expected, (section, field, sorted(stale))
 
 
