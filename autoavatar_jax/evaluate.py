@@ -63,10 +63,11 @@ class RolloutInputs(NamedTuple):
     history: jax.Array
 
 
-def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int) -> RolloutInputs:
+def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int, histories=None) -> RolloutInputs:
     """Slices a sequence's poses (L,75) and ground-truth heights (L,N) into RolloutInputs for
-    the first predicted frames `starts` (S,)."""
-    poses, heights, starts = np.asarray(poses), np.asarray(heights), np.asarray(starts)
+    the first predicted frames `starts` (S,); histories (S,T,*E) given (the latent methods'
+    fitted embeddings) are the history instead, and heights is then not read."""
+    poses, starts = np.asarray(poses), np.asarray(starts)
     before = config.pose_frames - 1
     if len(starts) and (starts.min() < reads_before(config) or starts.max() + horizon > len(poses)):
         raise ValueError(
@@ -74,7 +75,9 @@ def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int) ->
             f"each, in a sequence of {len(poses)} frames"
         )
     pose_windows = np.stack([poses[s - before : s + horizon] for s in starts])
-    histories = np.stack([heights[s - config.history : s] for s in starts])
+    if histories is None:
+        heights = np.asarray(heights)
+        histories = np.stack([heights[s - config.history : s] for s in starts])
     return RolloutInputs(jnp.asarray(pose_windows, jnp.float32), jnp.asarray(histories, jnp.float32))
 
 
@@ -88,19 +91,40 @@ def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0) -
     return jax.vmap(step)(inputs.poses, inputs.history)
 
 
+# The most starts one compiled rollout takes; more roll out in chunks of this many.
+ROLLOUT_CHUNK = 16
+
+
+def start_bucket(count: int, devices: int = 1) -> int:
+    """How many starts the rollout of `count` starts is compiled for: the next power of two,
+    at most ROLLOUT_CHUNK, made a multiple of `devices`. Padding to these few sizes keeps one
+    compiled rollout per method over sequences with different numbers of starts."""
+    if count < 1:
+        raise ValueError(f"a rollout needs at least one start, got {count}")
+    bucket = min(1 << (count - 1).bit_length(), ROLLOUT_CHUNK)
+    return -(-bucket // devices) * devices
+
+
 def sharded_rollouts(avatar: Avatar, inputs: RolloutInputs, mesh: Mesh | None = None,
                      warm_bracket: float = 0.0) -> Rollout:
-    """`rollouts` with the S starts split over the devices of a `sharding.data_mesh` (padded to a
-    multiple of them with copies of the last start, which are dropped again); the result on
-    the mesh's first device, where meshing and the metrics read it."""
-    if mesh is None or mesh.size == 1:
-        return rollouts(avatar, inputs, warm_bracket)
+    """`rollouts` of S starts padded to `start_bucket`'s size with copies of the last start
+    (dropped again) and run in chunks of that size, each split over the devices of a
+    `sharding.data_mesh`; the result on the first device, where meshing and the metrics read
+    it. Every start's rollout is its own, so the padding changes no result."""
+    devices = 1 if mesh is None else mesh.size
     count = inputs.poses.shape[0]
-    pad = (-count) % mesh.size
+    bucket = start_bucket(count, devices)
+    pad = (-count) % bucket
     padded = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), inputs)
-    result = rollouts(replicate(avatar, mesh), shard_leading(padded, mesh), warm_bracket)
-    first = jax.tree_util.tree_map(lambda x: x[:count], result)
-    return jax.device_put(first, mesh.devices.flat[0])
+    if devices > 1:
+        avatar = replicate(avatar, mesh)
+    chunks = []
+    for first in range(0, count + pad, bucket):
+        chunk = jax.tree_util.tree_map(lambda x: x[first : first + bucket], padded)
+        chunks.append(rollouts(avatar, chunk if devices == 1 else shard_leading(chunk, mesh), warm_bracket))
+    if devices > 1:
+        chunks = jax.device_put(chunks, mesh.devices.flat[0])
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:count], *chunks)
 
 
 def frame_at(result: Rollout, start: int, step: int) -> Frame:
@@ -201,10 +225,9 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
     starts = first + start_frames(stop - first, reads_before(config), settings.horizon, settings.every)
     if len(starts) == 0:
         return
-    inputs = rollout_inputs(np.asarray(arrays["poses"]), np.asarray(arrays["heights"]), starts, config,
-                            settings.horizon)
-    if config.uses_latents:
-        inputs = inputs._replace(history=fitted_histories(avatar, arrays, starts, settings))
+    histories = fitted_histories(avatar, arrays, starts, settings) if config.uses_latents else None
+    inputs = rollout_inputs(arrays["poses"], None if config.uses_latents else arrays["heights"], starts, config,
+                            settings.horizon, histories)
     # Committed where meshing reads it, as a restored checkpoint is: jit keys its executables
     # on whether arguments are committed, so a trained avatar and the untrained one of the
     # same configuration then share every compiled rollout, SDF and inside test.
