@@ -16,10 +16,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-# The k-NN lives in model.neighbours; the decoder's callers may still import it from here.
-from autoavatar_jax.model.neighbours import knn as knn
-from autoavatar_jax.model.neighbours import knn_blocked as knn_blocked
-
 NUM_FREQUENCIES = 4
 GEOMETRY_CHANNELS = 2 + 4 * NUM_FREQUENCIES
 SOFTPLUS_BETA = 100.0
