@@ -73,6 +73,32 @@ def body_points(synthetic):
     return vertices[farthest_point_observers(vertices)], vertices, normals
 
 
+def test_the_blocked_search_is_exact():
+    queries = jax.random.normal(jax.random.key(0), (5000, 3))
+    observers = jax.random.normal(jax.random.key(1), (257, 3))
+    indices = np.asarray(knn_blocked(queries, observers, 20))
+    distance = np.linalg.norm(np.asarray(queries)[:, None] - np.asarray(observers)[None], axis=-1)
+    np.testing.assert_array_equal(np.sort(indices, axis=1), np.sort(np.argsort(distance, axis=1)[:, :20], axis=1))
+    np.testing.assert_array_equal(indices[:, 0], distance.argmin(axis=1))
+
+
+def test_the_blocked_search_takes_the_nearest_blocks_exactly_on_a_surface():
+    # Observers on a sphere and queries along its normals, as the height encoding asks: the k
+    # nearest come from the k blocks of nearest minima, whatever the block boundaries (1003
+    # observers is no multiple of the block size).
+    rng = np.random.default_rng(0)
+    observers = rng.normal(size=(1003, 3))
+    observers /= np.linalg.norm(observers, axis=1, keepdims=True)
+    queries = observers[rng.choice(1003, 400)] * rng.uniform(0.9, 1.1, (400, 1))
+    for k in (1, 8, 20):
+        indices = np.asarray(knn_blocked(jnp.asarray(queries, jnp.float32), jnp.asarray(observers, jnp.float32), k))
+        got = np.linalg.norm(observers[indices] - queries[:, None], axis=-1)
+        expected = np.sort(np.linalg.norm(observers[None] - queries[:, None], axis=-1), axis=1)[:, :k]
+        np.testing.assert_allclose(got, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="at least k = 8 observers, got 5"):
+        knn_blocked(jnp.zeros((3, 3)), jnp.zeros((5, 3)), 8)
+
+
 @pytest.mark.parametrize("count, k", [(1283, 20), (600, 8), (333, 1)])
 def test_random_clouds_match_brute_force(count, k):
     # No observer count is a multiple of the run capacity or the block size; a fifth of the

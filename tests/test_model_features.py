@@ -18,13 +18,13 @@ from autoavatar_jax.model.decoder import (
     decoder_weights,
     fourier_encode,
     init_decoder,
-    knn,
     neighbour_geometry,
     project_features,
     softplus,
     softplus_and_slope,
 )
 from autoavatar_jax.model.losses import LossWeights, igr_loss, sdf_and_gradient
+from autoavatar_jax.model.neighbours import knn
 
 from helpers import perturbed
 
@@ -113,32 +113,6 @@ def test_root_frame_removes_the_global_placement():
     local = jnp.array([[0.1, 0.2, 0.3], [-0.5, 0.0, 0.4]])
     world = local @ jnp.asarray(rotation, jnp.float32).T + jnp.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(F.to_root_frame(world, frames), local, atol=1e-6)
-
-
-def test_knn_is_exact():
-    queries = jax.random.normal(jax.random.key(0), (5000, 3))
-    observers = jax.random.normal(jax.random.key(1), (257, 3))
-    indices = np.asarray(knn(queries, observers, 20))
-    distance = np.linalg.norm(np.asarray(queries)[:, None] - np.asarray(observers)[None], axis=-1)
-    np.testing.assert_array_equal(np.sort(indices, axis=1), np.sort(np.argsort(distance, axis=1)[:, :20], axis=1))
-    np.testing.assert_array_equal(indices[:, 0], distance.argmin(axis=1))
-
-
-def test_knn_takes_the_nearest_blocks_exactly_on_a_surface():
-    # Observers on a sphere and queries along its normals, as the height encoding asks: the k
-    # nearest come from the k blocks of nearest minima, whatever the block boundaries (1003
-    # observers is no multiple of the block size).
-    rng = np.random.default_rng(0)
-    observers = rng.normal(size=(1003, 3))
-    observers /= np.linalg.norm(observers, axis=1, keepdims=True)
-    queries = observers[rng.choice(1003, 400)] * rng.uniform(0.9, 1.1, (400, 1))
-    for k in (1, 8, 20):
-        indices = np.asarray(knn(jnp.asarray(queries, jnp.float32), jnp.asarray(observers, jnp.float32), k))
-        got = np.linalg.norm(observers[indices] - queries[:, None], axis=-1)
-        expected = np.sort(np.linalg.norm(observers[None] - queries[:, None], axis=-1), axis=1)[:, :k]
-        np.testing.assert_allclose(got, expected, atol=1e-6)
-    with pytest.raises(ValueError, match="at least k = 8 observers, got 5"):
-        knn(jnp.zeros((3, 3)), jnp.zeros((5, 3)), 8)
 
 
 @pytest.fixture(scope="module")
