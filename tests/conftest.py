@@ -11,6 +11,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
+import traceback
+from pathlib import Path
 
 from autoavatar_jax.host import keep_freed_host_memory
 
@@ -124,29 +127,76 @@ def small_body():
     return capsule_body(num_vertices=2500, voxel_size=0.008)
 
 
+# How long a test worker waits for another to make a directory they share.
+SHARED_WAIT_SECONDS = 1800
+
+
+def _shared_directory(tmp_path_factory, name: str) -> Path:
+    """A directory of this run that every pytest-xdist worker sees (their base directories'
+    parent), or of this process without xdist."""
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / name
+
+
+def _made_once(directory: Path, make) -> Path:
+    """directory, made by make(directory) in the first worker to ask for it; a worker that
+    asks while it is being made waits for it, and fails if making it failed."""
+    claim, done, failed = (directory.with_name(f"{directory.name}.{suffix}") for suffix in ("claim", "done", "failed"))
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        claim.mkdir()
+        claimed = True
+    except FileExistsError:
+        claimed = False
+    if not claimed:
+        waited = time.monotonic()
+        while not done.exists():
+            if failed.exists():
+                raise RuntimeError(f"another test worker failed to make {directory}:\n{failed.read_text()}")
+            if time.monotonic() - waited > SHARED_WAIT_SECONDS:
+                raise TimeoutError(f"{directory} not made by another test worker within {SHARED_WAIT_SECONDS} s")
+            time.sleep(0.5)
+        return directory
+    try:
+        make(directory)
+    except BaseException:
+        failed.write_text(traceback.format_exc())
+        raise
+    done.touch()
+    return directory
+
+
 @pytest.fixture(scope="session")
 def tiny_subject(tmp_path_factory, small_body):
-    """A DFaust-layout tree of the synthetic subject: 3 sequences of 12 frames, coarse body."""
+    """A DFaust-layout tree of the synthetic subject: 3 sequences of 12 frames, coarse body.
+    Made once for all test workers, which only read it."""
     from autoavatar_jax.data.synthetic4d import generate_subject
 
-    root = tmp_path_factory.mktemp("tiny-subject") / "data"
-    generate_subject(root, frames=SUBJECT_FRAMES, sequences=SEQUENCES, body=small_body, show_progress=False)
-    return root
+    def make(root):
+        generate_subject(root, frames=SUBJECT_FRAMES, sequences=SEQUENCES, body=small_body, show_progress=False)
+
+    return _made_once(_shared_directory(tmp_path_factory, "tiny-subject") / "data", make)
 
 
 @pytest.fixture(scope="session")
 def tiny_experiment_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("tiny-experiment")
+    """The tiny experiment's OUT, shared by the workers for its cache; the experiment itself
+    runs in one worker (`WORKER_GROUPS`)."""
+    directory = _shared_directory(tmp_path_factory, "tiny-experiment")
+    directory.mkdir(parents=True, exist_ok=True)
+    return directory
 
 
 @pytest.fixture(scope="session")
 def tiny_cache(tiny_subject, tiny_experiment_dir):
-    """The smoke-preset cache of the tiny subject, where the tiny experiment expects it."""
+    """The smoke-preset cache of the tiny subject, where the tiny experiment expects it. Made
+    once for all test workers, which only read it."""
     from autoavatar_jax.data.prepare import prepare_cache
 
-    cache = tiny_experiment_dir / "cache-smoke"
-    prepare_cache(tiny_subject, "90001", cache, "smoke", show_progress=False)
-    return cache
+    def make(cache):
+        prepare_cache(tiny_subject, "90001", cache, "smoke", show_progress=False)
+
+    return _made_once(tiny_experiment_dir / "cache-smoke", make)
 
 
 @pytest.fixture(scope="session")

@@ -30,8 +30,11 @@ def test_every_input_of_each_predictor_reaches_its_output():
     history = jnp.asarray(rng.standard_normal((3, 8)), jnp.float32)
     poses = jnp.asarray(0.3 * rng.standard_normal((4, 75)), jnp.float32)
     mlp = latent.GlobalPredictor(8)
-    params = mlp.init(jax.random.key(0), history, poses)
-    gradients = jax.grad(lambda h, p: jnp.sum(mlp.apply(params, h, p) ** 2), argnums=(0, 1))(history, poses)
+    # Jitted, as every model call here: op by op, flax's init and the gradient dispatch (and
+    # compile) each operation on its own, ten times the cost of one program.
+    params = jax.jit(mlp.init)(jax.random.key(0), history, poses)
+    gradients = jax.jit(jax.grad(lambda p, h, x: jnp.sum(mlp.apply(p, h, x) ** 2), argnums=(1, 2)))(
+        params, history, poses)
     # Every history embedding, the predicted frame's rotations, every earlier pose's (through the derivatives).
     assert all(float(jnp.abs(gradients[0][t]).max()) > 0 for t in range(3))
     assert all(float(jnp.abs(gradients[1][t, 6:]).max()) > 0 for t in range(4))
@@ -42,9 +45,10 @@ def test_every_input_of_each_predictor_reaches_its_output():
             jnp.asarray(rng.standard_normal((3, 4, 4, 4)), jnp.float32))
     params = jax.jit(unet.init)(jax.random.key(1), *maps)
     # The UNet's output layer starts at zero (as the paper's); a live one shows the paths.
-    params = jax.tree_util.tree_map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(2), x.shape), params)
+    params = jax.jit(lambda params: jax.tree_util.tree_map(
+        lambda x: x + 0.05 * jax.random.normal(jax.random.key(2), x.shape), params))(params)
     out, (pose_grad, derivative_grad, history_grad) = jax.jit(
-        lambda *m: jax.value_and_grad(lambda *m: jnp.sum(unet.apply(params, *m)), argnums=(0, 1, 2))(*m))(*maps)
+        jax.value_and_grad(lambda p, *m: jnp.sum(unet.apply(p, *m)), argnums=(1, 2, 3)))(params, *maps)
     assert jax.eval_shape(unet.apply, params, *maps).shape == (4, 4, 4)
     assert float(jnp.abs(pose_grad).max()) > 0
     assert all(float(jnp.abs(derivative_grad[t]).max()) > 0 for t in range(3))
@@ -81,12 +85,12 @@ def test_test_time_fitting_recovers_an_unseen_frame_better_than_the_mean(latent_
     arrays = cache.arrays(name)
     frame = first + 3
     pool, normals = jnp.asarray(arrays["points"][frame]), jnp.asarray(arrays["normals"][frame])
-    points = frame_points(jax.random.key(0), pool, normals, (128, 128, 64))
+    points = jax.jit(frame_points, static_argnums=3)(jax.random.key(0), pool, normals, (128, 128, 64))
     pose = jnp.asarray(arrays["poses"][frame])
     mean = training_mean(avatar)
     stacked = jax.tree_util.tree_map(lambda x: x[None], points)
     fitted, losses = fit_embeddings(avatar, pose[None], stacked, mean, steps=30, learning_rate=1e-2)
-    at_mean = float(embedding_loss(avatar, mean, pose, points))
+    at_mean = float(jax.jit(embedding_loss)(avatar, mean, pose, points))
     assert float(losses[0]) < 0.97 * at_mean
     assert float(jnp.abs(fitted[0] - mean).max()) > 1e-3
 

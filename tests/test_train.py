@@ -437,22 +437,30 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
     context, model = data.context, config.model
     detached_config = dataclasses.replace(config.train, differentiable_rollout=False)
     params = init_state(config, context).params
-    loss = lambda p, t: window_loss(p, context, window, model, t, 2)[0]  # noqa: E731
+    # One program each for the two gradients and one for the loss, which both sides of the
+    # difference share: in one jitted function XLA would compile the loss twice.
+    # The context and the window are arguments, not constants folded into each program.
+    window_loss_of = jax.jit(lambda p, c, w, t: window_loss(p, c, w, model, t, 2)[0], static_argnums=3)
+    gradient_of = jax.jit(jax.grad(window_loss_of), static_argnums=3)
+    loss = lambda p, t: window_loss_of(p, context, window, t)  # noqa: E731
+    gradient = lambda p, t: gradient_of(p, context, window, t)  # noqa: E731
     leaves = jax.tree_util.tree_leaves
-    dot = lambda a, b: sum(jnp.vdot(x, y) for x, y in zip(leaves(a), leaves(b)))  # noqa: E731
+    dot = jax.jit(lambda a, b: sum(jnp.vdot(x, y) for x, y in zip(leaves(a), leaves(b))))
 
     @jax.jit
-    def directional(params):
-        differentiable = jax.grad(loss)(params, config.train)
-        detached = jax.grad(loss)(params, detached_config)
+    def unit_direction(differentiable, detached):
         through = jax.tree_util.tree_map(jnp.subtract, differentiable, detached)
-        direction = jax.tree_util.tree_map(lambda g: g / jnp.sqrt(dot(through, through)), through)
-        eps = 1e-4
-        shifted = lambda s: jax.tree_util.tree_map(lambda p, d: p + s * d, params, direction)  # noqa: E731
-        finite = (loss(shifted(eps), config.train) - loss(shifted(-eps), config.train)) / (2 * eps)
-        return dot(differentiable, direction), dot(detached, direction), finite
+        return jax.tree_util.tree_map(lambda g: g / jnp.sqrt(dot(through, through)), through)
 
-    differentiable, detached, finite = (float(v) for v in directional(params))
+    shifted = jax.jit(lambda step, params, direction: jax.tree_util.tree_map(lambda p, d: p + step * d, params,
+                                                                             direction))
+    differentiable_gradient = gradient(params, config.train)
+    detached_gradient = gradient(params, detached_config)
+    direction = unit_direction(differentiable_gradient, detached_gradient)
+    eps = 1e-4
+    finite = (float(loss(shifted(eps, params, direction), config.train))
+              - float(loss(shifted(-eps, params, direction), config.train))) / (2 * eps)
+    differentiable, detached = float(dot(differentiable_gradient, direction)), float(dot(detached_gradient, direction))
     # The root find stops at 4 iterations or a 10 um bracket, so the loss is smooth only to a
     # few percent at this scale: on one CPU the central differences at eps 3e-5, 1e-4 and 3e-4
     # gave 1.099, 1.188 and 1.159 against the implicit gradient's 1.148 (a 2 cm prior blend;
