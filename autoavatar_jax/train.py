@@ -67,10 +67,12 @@ def rollout_histories(avatar: Avatar, window, steps: int):
     history = window.heights[-config.history :]
     if not config.uses_heights or steps == 1:
         return jnp.broadcast_to(history, (steps,) + history.shape)
-    predicted = rollout(avatar, window.poses[: config.pose_frames + steps - 2], history, keep_frames=False).heights
+    # Detached at its inputs, not its output: a scan that reads differentiated parameters is
+    # linearised while tracing even when its tangent is dropped (a third of the stage-2 update's tracing).
+    detached = dataclasses.replace(avatar, params=jax.lax.stop_gradient(avatar.params))
+    predicted = rollout(detached, window.poses[: config.pose_frames + steps - 2], history, keep_frames=False).heights
     heights = jnp.concatenate([history, predicted], axis=0)
-    histories = jnp.stack([heights[r : r + config.history] for r in range(steps)])
-    return jax.lax.stop_gradient(histories)
+    return jnp.stack([heights[r : r + config.history] for r in range(steps)])
 
 
 def window_loss(params, context: BodyContext, window, model: ModelConfig, train: TrainConfig, steps: int):

@@ -375,11 +375,14 @@ def test_every_data_and_evaluation_field_makes_stale_what_reads_it(tmp_path):
 def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, tiny_subject, experiment_args,
                                                                 tmp_path, capsys, monkeypatch):
     """An evaluation setting changed with --force: the trainings and the cache are kept, every
-    evaluation is made again, and experiment.json records what each artefact is made from."""
+    evaluation is made again, and experiment.json records what each artefact is made from. The
+    volume change's cube size changes no compiled program, so the rescoring compiles nothing new,
+    and only the volume change moves."""
     import shutil
 
     out = tmp_path / "copy"
     shutil.copytree(tiny_experiment, out)
+    before = json.loads((out / "results.json").read_text())
     writes = count_writes(monkeypatch, files)
 
     def refuse(*args, **kwargs):
@@ -387,16 +390,21 @@ def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, 
 
     monkeypatch.setattr(dfaust, "train", refuse)
     monkeypatch.setattr(dfaust, "prepare_cache", refuse)
-    changed = [*experiment_args, "--set", "evaluation.steps=1"]
+    changed = [*experiment_args, "--set", "evaluation.cube_size=0.03"]
     assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *changed, "--force"]) == 0
     printed = capsys.readouterr().out
     assert "removed eval/body, eval/hold, eval/ours, eval/pose" in printed
     assert printed.count("finished before") == 2 and "done before" not in printed
     assert not [w for w in writes if "/train/" in w], writes
     ledger = files.read_json(out / "experiment.json")["artefacts"]
-    assert ledger["eval/ours"]["config"]["evaluation"]["steps"] == [1]
+    assert ledger["eval/ours"]["config"]["evaluation"]["cube_size"] == 0.03
     assert {"cache-smoke", "train/ours", "train/pose", "eval/body", "eval/hold", "eval/pose"} <= set(ledger)
-    assert list(json.loads((out / "results.json").read_text())["interpolation"]["ours"]["scan_to_pred_mm"]) == ["1"]
+    after = json.loads((out / "results.json").read_text())
+    for split in ("interpolation", "extrapolation"):
+        for method in ("body", "hold", "ours", "pose"):
+            old_scores, new_scores = before[split][method], after[split][method]
+            assert new_scores["scan_to_pred_mm"] == pytest.approx(old_scores["scan_to_pred_mm"], rel=1e-5)
+            assert new_scores["volume_change_mse"]["2"] != old_scores["volume_change_mse"]["2"], (split, method)
 
 
 def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):

@@ -379,11 +379,24 @@ def test_non_finite_steps_are_skipped(data):
 
 @pytest.fixture(scope="module")
 def rollout_setup(data):
-    """A live 'ours' (every weight perturbed) and one stage-2 window of three rollout steps."""
+    """'ours' untrained and live (every weight perturbed), and stage-2 windows of three and of
+    two rollout steps. All committed to the device: jit compiles again for arguments placed
+    otherwise, and the two rollout tests share their programs."""
     config = with_train(TINY, rollout=3)
-    params = perturbed(init_state(config, data.context).params, 5, 1e-3)
-    window = sample_window(jax.random.key(0), with_rollout(data.stages[1], 3), PointCounts(64, 64, 32))
-    return config, params, window
+    untrained = init_state(config, data.context).params
+    windows = {steps: sample_window(jax.random.key(0), with_rollout(data.stages[1], steps), PointCounts(64, 64, 32))
+               for steps in (3, 2)}
+    return config, *committed(perturbed(untrained, 5, 1e-3), untrained, windows)
+
+
+# The two-step window's loss and its gradient, detached or differentiable (the static training
+# fields): one program each that both rollout tests call. The context and the window are
+# arguments, not constants folded into each program.
+def _two_step_loss(params, context, window, model, train):
+    return window_loss(params, context, window, model, train, 2)[0]
+
+
+two_step_loss_and_gradient = jax.jit(jax.value_and_grad(_two_step_loss), static_argnums=(3, 4))
 
 
 def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, rollout_setup):
@@ -391,29 +404,22 @@ def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, 
     the loss of the differentiable scan, and each step reads the previous step's prediction,
     re-encoded: checked against predictions made by hand from the network's encode and decode,
     without `Avatar` or `rollout`."""
-    config, params, window = rollout_setup
+    config, params, _, windows = rollout_setup
+    window = windows[3]
     context, model = data.context, config.model
-    scanned_config = dataclasses.replace(config.train, differentiable_rollout=True)
+    histories = jax.jit(lambda p: rollout_histories(Avatar(p, context, model), window, 3))(params)
 
     @jax.jit
-    def run(params):
-        histories = rollout_histories(Avatar(params, context, model), window, 3)
-        detached, _ = window_loss(params, context, window, model, config.train, 3)
-        scanned, _ = window_loss(params, context, window, model, scanned_config, 3)
+    def predicted_heights(params, heights, poses):
         net, avatar = AutoAvatar(model), Avatar(params, context, model)
+        features = net.apply(params, context, heights, poses, method=AutoAvatar.features)
+        frame = posed_frame(context, poses[-1], features)
+        sdf = lambda points: avatar.sdf(frame, points)  # noqa: E731
+        return encode_heights(sdf, frame.vertices, frame.normals, model)
 
-        def predicted_heights(heights, poses):
-            features = net.apply(params, context, heights, poses, method=AutoAvatar.features)
-            frame = posed_frame(context, poses[-1], features)
-            sdf = lambda points: avatar.sdf(frame, points)  # noqa: E731
-            return encode_heights(sdf, frame.vertices, frame.normals, model)
-
-        # Step 0: ground-truth history, poses 0-3; step 1: step 1's history, poses 1-4.
-        first = predicted_heights(window.heights[-3:], window.poses[:4])
-        second = predicted_heights(histories[1], window.poses[1:5])
-        return histories, detached, scanned, first, second
-
-    histories, detached, scanned, first, second = run(params)
+    # Step 0: ground-truth history, poses 0-3; step 1: step 1's history, poses 1-4.
+    first = predicted_heights(params, window.heights[-3:], window.poses[:4])
+    second = predicted_heights(params, histories[1], window.poses[1:5])
     assert histories.shape == (3, 3, context.body.num_vertices)
     np.testing.assert_array_equal(histories[0], window.heights)
     np.testing.assert_array_equal(histories[1, :2], window.heights[1:])
@@ -421,6 +427,11 @@ def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, 
     np.testing.assert_array_equal(histories[2, :2], histories[1, 1:])
     np.testing.assert_allclose(histories[2, 2], second, atol=5e-5)
     assert float(jnp.abs(histories[1, 2] - window.target_heights[0]).max()) > 1e-3
+    # The loss over the two-step window, both ways.
+    two_steps = with_train(config, rollout=2).train
+    (detached, _), (scanned, _) = (
+        two_step_loss_and_gradient(params, context, windows[2], model, dataclasses.replace(two_steps, **how))
+        for how in (dict(differentiable_rollout=False), dict(differentiable_rollout=True)))
     np.testing.assert_allclose(detached, scanned, rtol=1e-5)
 
 
@@ -432,18 +443,11 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
     differentiable gradient. The parameters are the untrained ones: the body prior gives one
     smooth crossing per line, so the loss is smooth at the finite difference's scale (with
     random weights a line can switch between crossings within it)."""
-    config, _, window = rollout_setup
+    config, _, params, windows = rollout_setup
     config = with_train(config, rollout=2, differentiable_rollout=True)
-    context, model = data.context, config.model
+    context, model, window = data.context, config.model, windows[2]
     detached_config = dataclasses.replace(config.train, differentiable_rollout=False)
-    params = init_state(config, context).params
-    # One program each for the two gradients and one for the loss, which both sides of the
-    # difference share: in one jitted function XLA would compile the loss twice.
-    # The context and the window are arguments, not constants folded into each program.
-    window_loss_of = jax.jit(lambda p, c, w, t: window_loss(p, c, w, model, t, 2)[0], static_argnums=3)
-    gradient_of = jax.jit(jax.grad(window_loss_of), static_argnums=3)
-    loss = lambda p, t: window_loss_of(p, context, window, t)  # noqa: E731
-    gradient = lambda p, t: gradient_of(p, context, window, t)  # noqa: E731
+    loss_and_gradient = lambda p, t: two_step_loss_and_gradient(p, context, window, model, t)  # noqa: E731
     leaves = jax.tree_util.tree_leaves
     dot = jax.jit(lambda a, b: sum(jnp.vdot(x, y) for x, y in zip(leaves(a), leaves(b))))
 
@@ -454,12 +458,12 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
 
     shifted = jax.jit(lambda step, params, direction: jax.tree_util.tree_map(lambda p, d: p + step * d, params,
                                                                              direction))
-    differentiable_gradient = gradient(params, config.train)
-    detached_gradient = gradient(params, detached_config)
+    _, differentiable_gradient = loss_and_gradient(params, config.train)
+    _, detached_gradient = loss_and_gradient(params, detached_config)
     direction = unit_direction(differentiable_gradient, detached_gradient)
     eps = 1e-4
-    finite = (float(loss(shifted(eps, params, direction), config.train))
-              - float(loss(shifted(-eps, params, direction), config.train))) / (2 * eps)
+    finite = (float(loss_and_gradient(shifted(eps, params, direction), config.train)[0])
+              - float(loss_and_gradient(shifted(-eps, params, direction), config.train)[0])) / (2 * eps)
     differentiable, detached = float(dot(differentiable_gradient, direction)), float(dot(detached_gradient, direction))
     # The root find stops at 4 iterations or a 10 um bracket, so the loss is smooth only to a
     # few percent at this scale: on one CPU the central differences at eps 3e-5, 1e-4 and 3e-4
