@@ -104,15 +104,15 @@ def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body
     variants_h = jnp.stack([heights, heights + 0.01] + [heights] * frames)
     variants_p = jnp.stack([poses, poses] + [poses.at[i].add(bend) for i in range(frames)])
 
-    avatar = Avatar(params, context16, config)
-
+    # The parameters and the context are arguments: as constants XLA would fold what it can of the network.
     @jax.jit
-    def features_and_sdf(h, p):
+    def features_and_sdf(params, context, h, p):
+        avatar = Avatar(params, context, config)
         features = avatar.features(h, p)
         # Every variant is decoded in the base pose, so the SDF differs only through features.
-        return features, avatar.sdf(posed_frame(context16, poses[-1], features), queries)
+        return features, avatar.sdf(posed_frame(context, poses[-1], features), queries)
 
-    features, sdf = jax.vmap(features_and_sdf)(variants_h, variants_p)
+    features, sdf = jax.vmap(features_and_sdf, in_axes=(None, None, 0, 0))(params, context16, variants_h, variants_p)
     assert features.shape == (len(variants_h), n, 64) and sdf.shape == (len(variants_h), 64)
     assert np.isfinite(np.asarray(sdf)).all()
     names = ["heights", *range(frames)]
