@@ -68,7 +68,7 @@ def rollout_histories(avatar: Avatar, window, steps: int):
     if not config.uses_heights or steps == 1:
         return jnp.broadcast_to(history, (steps,) + history.shape)
     # Detached at its inputs, not its output: a scan that reads differentiated parameters is
-    # linearised while tracing even when its tangent is dropped (a third of the stage-2 update's tracing).
+    # linearised while tracing even when its tangent is then dropped (docs/experiments.md, section 6).
     detached = dataclasses.replace(avatar, params=jax.lax.stop_gradient(avatar.params))
     predicted = rollout(detached, window.poses[: config.pose_frames + steps - 2], history, keep_frames=False).heights
     heights = jnp.concatenate([history, predicted], axis=0)
