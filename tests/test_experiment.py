@@ -109,7 +109,9 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
         frame = posed_frame(context, pose, features)
         return lambda points: avatar.sdf(frame, points)
 
-    encode = jax.jit(lambda history, window: net.apply(params, context, history, window, method=AutoAvatar.features))
+    features_of = jax.jit(lambda params, history, window: net.apply(params, context, history, window,
+                                                                    method=AutoAvatar.features))
+    encode = lambda history, window: features_of(params, history, window)  # noqa: E731
     # Step 1 predicts frame 10 from the ground truth of frames 7-9; step 2 frame 11 from 8, 9
     # and step 1's re-encoded prediction (bracketed near frame 9's heights first, as the
     # evaluation does), head, hands and feet held at step 1's features.
@@ -121,11 +123,11 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
                                                heights[9], settings.warm_bracket))()
     second = encode(jnp.concatenate([heights[8:10], predicted[None]]), poses[8:12])
     second = freeze_extremities(second, first, context.extremity)
-    sdf2 = jax.jit(sdf_of(second, poses[11]))
+    sdf1, sdf2 = jax.jit(sdf1), jax.jit(sdf_of(second, poses[11]))
 
     assert settings.mesh_resolution == 32
     scores = json.loads((out / "results.json").read_text())["interpolation"]["ours"]
-    for step, sdf, frame in ((1, jax.jit(sdf1), 10), (2, sdf2, 11)):
+    for step, sdf, frame in ((1, sdf1, 10), (2, sdf2, 11)):
         body = pose_body(context.body, poses[frame : frame + 1])[0][0]
         grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
         axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
@@ -147,7 +149,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     assert why is None
     offsets = cube_offsets(settings.seed, settings.cube_points, settings.cube_size)
     predicted, scanned = [], []
-    for frame, sdf in zip((10, 11), (jax.jit(sdf1), sdf2)):
+    for frame, sdf in zip((10, 11), (sdf1, sdf2)):
         centers = registrations["chicken_wings"][frame]
         predicted.append(
             inside_fractions(lambda p: np.asarray(sdf(jnp.asarray(p, jnp.float32))) < 0.0, centers, offsets)
