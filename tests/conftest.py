@@ -6,13 +6,12 @@ the same program from different Python functions (a re-traced jit, another modul
 then compile it once, and nothing is left behind or read from an earlier run.
 """
 
+import fcntl
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
-import time
-import traceback
 from pathlib import Path
 
 from autoavatar_jax.host import keep_freed_host_memory
@@ -127,10 +126,6 @@ def small_body():
     return capsule_body(num_vertices=2500, voxel_size=0.008)
 
 
-# How long a test worker waits for another to make a directory they share.
-SHARED_WAIT_SECONDS = 1800
-
-
 def _shared_directory(tmp_path_factory, name: str) -> Path:
     """A directory of this run that every pytest-xdist worker sees (their base directories'
     parent), or of this process without xdist."""
@@ -139,30 +134,16 @@ def _shared_directory(tmp_path_factory, name: str) -> Path:
 
 
 def _made_once(directory: Path, make) -> Path:
-    """directory, made by make(directory) in the first worker to ask for it; a worker that
-    asks while it is being made waits for it, and fails if making it failed."""
-    claim, done, failed = (directory.with_name(f"{directory.name}.{suffix}") for suffix in ("claim", "done", "failed"))
+    """directory, made by make(directory) in the first worker to ask for it. The others wait
+    on an OS lock (flock, released if its holder dies) and find it made; if making it failed,
+    the next worker tries again."""
+    done = directory.with_name(f"{directory.name}.done")
     directory.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        claim.mkdir()
-        claimed = True
-    except FileExistsError:
-        claimed = False
-    if not claimed:
-        waited = time.monotonic()
-        while not done.exists():
-            if failed.exists():
-                raise RuntimeError(f"another test worker failed to make {directory}:\n{failed.read_text()}")
-            if time.monotonic() - waited > SHARED_WAIT_SECONDS:
-                raise TimeoutError(f"{directory} not made by another test worker within {SHARED_WAIT_SECONDS} s")
-            time.sleep(0.5)
-        return directory
-    try:
-        make(directory)
-    except BaseException:
-        failed.write_text(traceback.format_exc())
-        raise
-    done.touch()
+    with open(directory.with_name(f"{directory.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            make(directory)
+            done.touch()
     return directory
 
 

@@ -77,8 +77,8 @@ def test_the_blocked_search_is_exact():
     queries = jax.random.normal(jax.random.key(0), (5000, 3))
     observers = jax.random.normal(jax.random.key(1), (257, 3))
     indices = np.asarray(knn_blocked(queries, observers, 20))
-    distance = np.linalg.norm(np.asarray(queries)[:, None] - np.asarray(observers)[None], axis=-1)
-    np.testing.assert_array_equal(np.sort(indices, axis=1), np.sort(np.argsort(distance, axis=1)[:, :20], axis=1))
+    nearest, distance = brute_force(queries, observers, 20)
+    np.testing.assert_array_equal(np.sort(indices, axis=1), np.sort(nearest, axis=1))
     np.testing.assert_array_equal(indices[:, 0], distance.argmin(axis=1))
 
 
@@ -93,7 +93,7 @@ def test_the_blocked_search_takes_the_nearest_blocks_exactly_on_a_surface():
     for k in (1, 8, 20):
         indices = np.asarray(knn_blocked(jnp.asarray(queries, jnp.float32), jnp.asarray(observers, jnp.float32), k))
         got = np.linalg.norm(observers[indices] - queries[:, None], axis=-1)
-        expected = np.sort(np.linalg.norm(observers[None] - queries[:, None], axis=-1), axis=1)[:, :k]
+        expected = np.sort(brute_force(queries, observers, k)[1], axis=1)[:, :k]
         np.testing.assert_allclose(got, expected, atol=1e-6)
     with pytest.raises(ValueError, match="at least k = 8 observers, got 5"):
         knn_blocked(jnp.zeros((3, 3)), jnp.zeros((5, 3)), 8)

@@ -17,6 +17,8 @@ from autoavatar_jax.model.fitting import embedding_loss, fit_embeddings, frame_p
 from autoavatar_jax.runs import load_run
 from autoavatar_jax.train import train
 
+from helpers import perturbed
+
 LATENT = get_config(
     "smoke", model=dict(method="g_embed", uv_resolution=16, global_embedding=16, additions=None),
     train=dict(stage1_steps=30, stage2_steps=10, stage1_points=(128, 128, 64), stage2_points=(32, 32, 16),
@@ -45,8 +47,7 @@ def test_every_input_of_each_predictor_reaches_its_output():
             jnp.asarray(rng.standard_normal((3, 4, 4, 4)), jnp.float32))
     params = jax.jit(unet.init)(jax.random.key(1), *maps)
     # The UNet's output layer starts at zero (as the paper's); a live one shows the paths.
-    params = jax.jit(lambda params: jax.tree_util.tree_map(
-        lambda x: x + 0.05 * jax.random.normal(jax.random.key(2), x.shape), params))(params)
+    params = perturbed(params, 2, 0.05)
     out, (pose_grad, derivative_grad, history_grad) = jax.jit(
         jax.value_and_grad(lambda p, *m: jnp.sum(unet.apply(p, *m)), argnums=(1, 2, 3)))(params, *maps)
     assert jax.eval_shape(unet.apply, params, *maps).shape == (4, 4, 4)
