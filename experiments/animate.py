@@ -457,6 +457,8 @@ def main(argv=None) -> int:
         motion = None if motion_kind(args.motion) == "amass" else read_motion(args.motion, frames=args.frames)
         if motion is not None:
             check_motion(motion, config)
+        out = args.out or _default_out(args.run, args.motion)
+        out.mkdir(parents=True, exist_ok=True)
         avatar, _ = load_run(args.run)
         baseline = None
         if pose_run is not None:
@@ -468,7 +470,6 @@ def main(argv=None) -> int:
             print(f"warning: {motion.source} is at {motion.fps:g} fps; the avatar learnt its dynamics at "
                   f"{motions.FPS:g} fps, one pose per frame, so its soft tissue moves as if the motion played "
                   f"at {motions.FPS:g} fps", file=sys.stderr)
-        out = args.out or _default_out(args.run, args.motion)
         sources = {"run": str(args.run.absolute()), "pose_run": None if pose_run is None else str(pose_run.absolute())}
         record = animate(avatar, motion, out, baseline, settings, args.fps, show_progress=not args.quiet,
                          sources=sources)
