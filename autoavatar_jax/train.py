@@ -234,18 +234,16 @@ def train(cache, run_dir, config: ExperimentConfig, resume: bool = False, show_p
         raise ValueError("extend continues an existing run: pass it with resume")
     mesh = data_mesh(devices)
     check_batch(config.train.batch, mesh)
+    data = load_training_data(cache, config) if data is None else data
+    if (data.stages[1].history, data.stages[2].rollout) != (config.model.pose_frames - 1, stage2_rollout(config)):
+        raise ValueError(f"the training data holds windows of {data.stages[1].history} poses before and "
+                         f"{data.stages[2].rollout} rollout steps, the configuration reads "
+                         f"{config.model.pose_frames - 1} and {stage2_rollout(config)}: "
+                         "use load_training_data(cache, config)")
     run = RunDir(run_dir)
-    # Processes of one distributed run share the directory; the first one owns it. It is claimed
-    # before the data's slow load, so an --out that cannot be made fails at once.
+    # Processes of one distributed run share the directory; the first one owns it.
     owner = files.owned_directory(run.path) if is_main_process() else contextlib.nullcontext()
     with owner:
-        data = load_training_data(cache, config) if data is None else data
-        if (data.stages[1].history, data.stages[2].rollout) != (config.model.pose_frames - 1,
-                                                                 stage2_rollout(config)):
-            raise ValueError(f"the training data holds windows of {data.stages[1].history} poses before and "
-                             f"{data.stages[2].rollout} rollout steps, the configuration reads "
-                             f"{config.model.pose_frames - 1} and {stage2_rollout(config)}: "
-                             "use load_training_data(cache, config)")
         return _train_run(run, config, data, resume, extend, mesh, max_steps, show_progress, tensorboard)
 
 
