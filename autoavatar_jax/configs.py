@@ -250,12 +250,12 @@ def _merged(base: dict, changes: dict) -> dict:
 # A first run of every stage in minutes: the quick preset with every size cut down, its
 # training settings otherwise kept, so that it exercises the quick preset's code paths.
 PRESETS["smoke"] = _merged(PRESETS["quick"], {
-    "data": dict(points=1024, frames=32, sequences=("jumping_jacks", "light_hopping_loose", "shake_hips",
-                                                    "chicken_wings", "running_on_spot", "one_leg_jump")),
+    "data": dict(points=1024, frames=32, sequences=("jumping_jacks", "chicken_wings", "running_on_spot",
+                                                    "one_leg_jump")),
     "model": dict(uv_resolution=32),
-    "train": dict(stage1_steps=40, stage2_steps=8, stage1_points=(256, 256, 64), stage2_points=(128, 128, 64),
+    "train": dict(stage1_steps=32, stage2_steps=4, stage1_points=(256, 256, 64), stage2_points=(128, 128, 64),
                   checkpoint_every=16, log_every=8),
-    "evaluation": dict(mesh_resolution=32, steps=(1, 2, 4), every=8, embedding_steps=20,
+    "evaluation": dict(mesh_resolution=32, steps=(1, 2, 4), every=12, embedding_steps=20,
                        embedding_points=(128, 128, 64)),
 })
 

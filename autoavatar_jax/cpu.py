@@ -22,6 +22,11 @@ is read at each trace, so set it before the first one: a compiled program keeps 
 was traced with. The benchmarks' ``--cpu-workarounds on|off`` flag sets it, so that a GPU run
 can be timed with and without the workarounds.
 
+A run that compiles for longer than it computes (the `smoke` preset, the tests) is better
+served by XLA compiling faster and running slower: `compile_for_short_runs` sets the XLA flags
+`SHORT_RUN_XLA_FLAGS` for the process, before its backend starts. The commands call it for the
+`smoke` preset; results agree to float32 rounding.
+
 The host allocator setting (`autoavatar_jax.host`) is a process setting, not part of any
 traced program; each command applies it at its start.
 """
@@ -30,6 +35,8 @@ from __future__ import annotations
 
 import functools
 import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +45,9 @@ __all__ = [
     "ENVIRONMENT_VARIABLE",
     "WORKAROUNDS_FLAG",
     "add_untied_bias",
+    "SHORT_RUN_XLA_FLAGS",
     "add_workarounds_flag",
+    "compile_for_short_runs",
     "conv_nhwc",
     "workarounds_choice",
     "workarounds_enabled",
@@ -84,6 +93,28 @@ def workarounds_choice(choice: str | None) -> bool:
             raise ValueError(f"{WORKAROUNDS_FLAG} must be one of {', '.join(_FLAG_SETTINGS)}, got {choice!r}")
         os.environ[ENVIRONMENT_VARIABLE] = _FLAG_SETTINGS[choice]
     return workarounds_enabled()
+
+
+#: LLVM at -O1 instead of XLA:CPU's -O2, and XLA:CPU's older loop emitters instead of its MLIR
+#: fusion emitters: the tiny models' programs compile 16-40 % faster (docs/experiments.md).
+SHORT_RUN_XLA_FLAGS = ("--xla_backend_optimization_level=1", "--xla_cpu_use_fusion_emitters=false")
+
+
+def _xla_accepts(flag: str) -> bool:
+    # A flag this XLA does not know aborts the process that reads it, so a child tries it first.
+    env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True)
+    return probe.returncode == 0
+
+
+def compile_for_short_runs() -> list[str]:
+    """Adds to ``XLA_FLAGS`` those of SHORT_RUN_XLA_FLAGS that it lacks and this XLA accepts (each
+    tried in a child process); returns the process's XLA_FLAGS as a list. Takes effect only
+    when called before jax's backend starts (its first computation or `jax.devices()`)."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    flags += [flag for flag in SHORT_RUN_XLA_FLAGS if flag not in flags and _xla_accepts(flag)]
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+    return flags
 
 
 def _sum_leading(x: Array, ndim: int) -> Array:

@@ -93,15 +93,19 @@ def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0) -
 
 # The most starts one compiled rollout takes; more roll out in chunks of this many.
 ROLLOUT_CHUNK = 16
+# The fewest: a sequence with one start and one with two then share a compiled rollout, which
+# costs more to compile than a start to roll out at the sizes where single starts occur.
+SMALLEST_BUCKET = 2
 
 
 def start_bucket(count: int, devices: int = 1) -> int:
     """How many starts the rollout of `count` starts is compiled for: the next power of two,
-    at most ROLLOUT_CHUNK, made a multiple of `devices`. Padding to these few sizes keeps one
-    compiled rollout per method over sequences with different numbers of starts."""
+    at least SMALLEST_BUCKET and at most ROLLOUT_CHUNK, made a multiple of `devices`. Padding
+    to these few sizes keeps one compiled rollout per method over sequences with different
+    numbers of starts."""
     if count < 1:
         raise ValueError(f"a rollout needs at least one start, got {count}")
-    bucket = min(1 << (count - 1).bit_length(), ROLLOUT_CHUNK)
+    bucket = min(max(SMALLEST_BUCKET, 1 << (count - 1).bit_length()), ROLLOUT_CHUNK)
     return -(-bucket // devices) * devices
 
 

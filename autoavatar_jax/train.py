@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from autoavatar_jax import files
 from autoavatar_jax.configs import ExperimentConfig, TrainConfig, add_config_arguments, config_from_arguments
+from autoavatar_jax.cpu import compile_for_short_runs
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.data.pipeline import (
     DeviceCache,
@@ -316,6 +317,8 @@ def main(argv=None) -> int:
     add_config_arguments(parser)
     args = parser.parse_args(argv)
     keep_freed_host_memory()
+    if args.preset == "smoke":
+        compile_for_short_runs()  # before jax's backend starts (autoavatar_jax.cpu)
     if args.distributed:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     try:

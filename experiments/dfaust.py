@@ -45,6 +45,7 @@ from autoavatar_jax.configs import (
     config_from_json,
     stale,
 )
+from autoavatar_jax.cpu import compile_for_short_runs
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.cache import MANIFEST, Cache
 from autoavatar_jax.data.prepare import prepare_cache
@@ -97,6 +98,8 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     keep_freed_host_memory()  # before jax's backend starts its threads (autoavatar_jax.host)
     args = parse_args(argv)
+    if args.preset == "smoke":
+        compile_for_short_runs()  # before jax's backend starts (autoavatar_jax.cpu)
     try:
         return run(args)
     except (ValueError, OSError) as error:

@@ -9,42 +9,25 @@ then compile it once, and nothing is left behind or read from an earlier run.
 import fcntl
 import os
 import shutil
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
+from autoavatar_jax.cpu import compile_for_short_runs
 from autoavatar_jax.host import keep_freed_host_memory
 
 # This process, like a command at its start, sets the allocator before jax's backend starts (autoavatar_jax.host).
 keep_freed_host_memory()
 
-# The tests' models are tiny and run a few steps, so compiling is most of their time: LLVM at
-# -O1 instead of XLA:CPU's -O2 compiles the same HLO programs faster (docs/experiments.md), and
-# every comparison a test makes is between programs built alike.
+# The tests' models are tiny and run a few steps, so compiling is most of their time: they
+# compile as the smoke preset does (`cpu.compile_for_short_runs`), and every comparison a test
+# makes is between programs built alike.
 # Under pytest-xdist each worker gets one core's worth of XLA threads: two workers that each
-# ran a two-thread pool on two cores would only take turns.
-test_flags = ["--xla_backend_optimization_level=1"]
-if os.environ.get("PYTEST_XDIST_WORKER"):
-    test_flags.append("--xla_cpu_multi_thread_eigen=false")
-# XLA:CPU's older loop emitters compile the tiny experiment's training updates faster than its
-# MLIR fusion emitters (docs/experiments.md). A flag this XLA does not know aborts the process
-# that reads it, so the controller tries it in a child first (pytest-xdist's workers inherit
-# the result).
-LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
-
-
-def _xla_accepts(flag: str) -> bool:
-    env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
-    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True)
-    return probe.returncode == 0
-
-
-if not os.environ.get("PYTEST_XDIST_WORKER") and _xla_accepts(LEGACY_EMITTERS):
-    test_flags.append(LEGACY_EMITTERS)
-# Workers inherit the controller's flags: each is added once.
-xla_flags = os.environ.get("XLA_FLAGS", "").split()
-os.environ["XLA_FLAGS"] = " ".join(xla_flags + [flag for flag in test_flags if flag not in xla_flags])
+# ran a two-thread pool on two cores would only take turns. Workers inherit the controller's
+# flags, and each flag is added once.
+ONE_THREAD = "--xla_cpu_multi_thread_eigen=false"
+if os.environ.get("PYTEST_XDIST_WORKER") and ONE_THREAD not in os.environ.get("XLA_FLAGS", "").split():
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD}".strip()
+compile_for_short_runs()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -103,13 +103,13 @@ def test_the_smoke_preset_is_the_quick_one_cut_down():
     same = ("learning_rate", "finetune_learning_rate", "rollout", "perturbation_sigma", "loss_weights")
     assert all(getattr(smoke.train, name) == getattr(quick.train, name) for name in same)
     assert smoke.train.total_steps < quick.train.total_steps and smoke.evaluation.horizon == 4
-    assert quick.data.sequences is None and len(smoke.data.sequences) == 6
+    assert quick.data.sequences is None and len(smoke.data.sequences) == 4
 
 
 def test_the_synthetic_sequences_are_named_and_keep_the_held_out_ones():
-    wanted = "jumping_jacks, chicken_wings,running_on_spot,one_leg_jump"
+    wanted = "shake_hips, chicken_wings,running_on_spot,one_leg_jump"
     settings = parse_overrides([f"data.sequences={wanted}"])
-    assert settings == {"data": {"sequences": ("jumping_jacks", "chicken_wings", "running_on_spot", "one_leg_jump")}}
+    assert settings == {"data": {"sequences": ("shake_hips", "chicken_wings", "running_on_spot", "one_leg_jump")}}
     assert get_config("smoke", settings).data.sequences == settings["data"]["sequences"]
     with pytest.raises(ValueError, match="running_on_spot, one_leg_jump missing"):
         get_config("smoke", parse_overrides(["data.sequences=jumping_jacks,chicken_wings"]))

@@ -2,6 +2,7 @@
 with its gradients, and the switch reads its override, then the environment, then the backend."""
 
 import argparse
+import os
 
 import jax
 import jax.numpy as jnp
@@ -77,3 +78,14 @@ def test_the_benchmarks_flag_sets_the_switch_for_the_process(monkeypatch):
     assert cpu.workarounds_enabled()
     with pytest.raises(ValueError, match="--cpu-workarounds must be one of on, off"):
         cpu.workarounds_choice("auto")
+
+
+def test_short_run_flags_are_added_once_and_only_those_xla_accepts(monkeypatch):
+    """Flags already set stay once; a flag this XLA does not know (tried in a child process,
+    where it aborts) is left out rather than aborting this process's backend."""
+    unknown = "--xla_no_such_flag_anywhere=true"
+    monkeypatch.setattr(cpu, "SHORT_RUN_XLA_FLAGS", (cpu.SHORT_RUN_XLA_FLAGS[0], unknown))
+    monkeypatch.setenv("XLA_FLAGS", f"--xla_dump_to=/dev/null {cpu.SHORT_RUN_XLA_FLAGS[0]}")
+    flags = cpu.compile_for_short_runs()
+    assert flags == ["--xla_dump_to=/dev/null", cpu.SHORT_RUN_XLA_FLAGS[0]]
+    assert os.environ["XLA_FLAGS"] == " ".join(flags)

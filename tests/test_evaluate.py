@@ -108,7 +108,7 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
 
 
 def test_starts_pad_to_a_few_sizes_that_share_one_compiled_rollout(live_avatar, monkeypatch):
-    assert [start_bucket(n) for n in (1, 2, 3, 4, 5, 9, 16, 17, 40)] == [1, 2, 4, 4, 8, 16, 16, 16, 16]
+    assert [start_bucket(n) for n in (1, 2, 3, 4, 5, 9, 16, 17, 40)] == [2, 2, 4, 4, 8, 16, 16, 16, 16]
     assert start_bucket(1, devices=2) == 2 and start_bucket(5, devices=3) == 9
     avatar, n = live_avatar, live_avatar.context.body.num_vertices
     poses = 0.1 * jax.random.normal(jax.random.key(4), (10, 75))

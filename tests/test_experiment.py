@@ -319,9 +319,9 @@ def test_force_remakes_exactly_the_stale_artefacts(tmp_path, capsys):
     assert dfaust.stale_artefacts(out, changed(), ["ours"]) == {}
     new = changed("evaluation.every=10")
     found = dfaust.stale_artefacts(out, new, ["ours"])
-    assert found == {name: ["config.evaluation.every: 8 there, 10 now"] for name in ("eval/body", "eval/hold",
+    assert found == {name: ["config.evaluation.every: 12 there, 10 now"] for name in ("eval/body", "eval/hold",
                                                                                         "eval/ours")}
-    with pytest.raises(ValueError, match=r"evaluation.every: 8 there, 10 now.*--force to remake eval/body, "
+    with pytest.raises(ValueError, match=r"evaluation.every: 12 there, 10 now.*--force to remake eval/body, "
                                          r"eval/hold, eval/ours there"):
         dfaust._refuse_or_remove(out, found, new, force=False)
     assert left() == (everything, set(timings))  # refused: nothing touched
