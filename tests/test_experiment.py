@@ -354,7 +354,7 @@ def test_every_data_and_evaluation_field_makes_stale_what_reads_it(tmp_path):
 
     changes = {
         "data": dict(crop_margin_m=0.2, outlier_distance_m=0.2, decimation_vertices=5000, points=512, frames=20,
-                     sequences=("jumping_jacks", "chicken_wings", "running_on_spot", "one_leg_jump")),
+                     sequences=("shake_hips", "chicken_wings", "running_on_spot", "one_leg_jump")),
         "evaluation": dict(mesh_resolution=64, start_resolution=8, mesh_margin=0.2, lipschitz=2.0, steps=(1, 2),
                            every=10, cube_points=20, cube_size=0.1, seed=1, warm_bracket=0.0, embedding_steps=10,
                            embedding_learning_rate=2e-3, embedding_points=(64, 64, 32)),
