@@ -31,7 +31,7 @@ from autoavatar_jax.meshing import MeshResult, grid_for_box, mesh_sdf
 from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_prediction_mm, volume_change_mse
 from autoavatar_jax.model.additions import with_body_prior
 from autoavatar_jax.model.autoavatar import Frame, ModelConfig
-from autoavatar_jax.model.avatar import Avatar, Rollout, rollout
+from autoavatar_jax.model.avatar import Avatar, Rollout, rollout, rollout_at
 from autoavatar_jax.model.fitting import fit_embeddings, frame_points, training_mean
 from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.sharding import replicate, shard_leading
@@ -81,14 +81,26 @@ def rollout_inputs(poses, heights, starts, config: ModelConfig, horizon: int, hi
     return RolloutInputs(jnp.asarray(pose_windows, jnp.float32), jnp.asarray(histories, jnp.float32))
 
 
-@functools.partial(jax.jit, static_argnames="warm_bracket")
-def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0) -> Rollout:
+@functools.partial(jax.jit, static_argnames=("warm_bracket", "steps"))
+def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0, steps: tuple | None = None) -> Rollout:
     """Every start's rollout at once, the extremities held (the paper's inference): a Rollout
-    whose heights (S,K,N) and frames lead with (S,K); warm_bracket (metres, static) as for
-    `model.avatar.rollout` (`EvaluationConfig.warm_bracket`). The avatar's config is static,
-    so this compiles once per configuration and input shapes."""
+    whose heights (S,K,N) and frames lead with (S,K), or with steps (1-based, static) given
+    with (S,len(steps)), those steps' frames (read them with `frame_at`'s steps). A method
+    that reads no history then computes those steps only (`model.avatar.rollout_at`; its
+    heights are zeros). warm_bracket (metres, static) as for `model.avatar.rollout`
+    (`EvaluationConfig.warm_bracket`). The avatar's config is static, so this compiles once
+    per configuration, steps and input shapes."""
+    horizon = inputs.poses.shape[1] - avatar.config.pose_frames + 1
+    if steps is not None and not avatar.config.autoregressive:
+        at = jax.vmap(functools.partial(rollout_at, avatar, steps=steps, hold_extremities=True))(*inputs)
+        return Rollout(jnp.zeros((inputs.poses.shape[0], horizon, at.heights.shape[-1]), at.heights.dtype),
+                       at.frames, None)
     step = functools.partial(rollout, avatar, hold_extremities=True, warm_bracket=warm_bracket)
-    return jax.vmap(step)(inputs.poses, inputs.history)
+    result = jax.vmap(step)(inputs.poses, inputs.history)
+    if steps is None:
+        return result
+    kept = jax.tree_util.tree_map(lambda x: x[:, np.asarray(steps) - 1], result.frames)
+    return Rollout(result.heights, kept, result.observed)
 
 
 # The most starts one compiled rollout takes; more roll out in chunks of this many.
@@ -110,7 +122,7 @@ def start_bucket(count: int, devices: int = 1) -> int:
 
 
 def sharded_rollouts(avatar: Avatar, inputs: RolloutInputs, mesh: Mesh | None = None,
-                     warm_bracket: float = 0.0) -> Rollout:
+                     warm_bracket: float = 0.0, steps: tuple | None = None) -> Rollout:
     """`rollouts` of S starts padded to `start_bucket`'s size with copies of the last start
     (dropped again) and run in chunks of that size, each split over the devices of a
     `sharding.data_mesh`; the result on the first device, where meshing and the metrics read
@@ -125,16 +137,19 @@ def sharded_rollouts(avatar: Avatar, inputs: RolloutInputs, mesh: Mesh | None = 
     chunks = []
     for first in range(0, count + pad, bucket):
         chunk = jax.tree_util.tree_map(lambda x: x[first : first + bucket], padded)
-        chunks.append(rollouts(avatar, chunk if devices == 1 else shard_leading(chunk, mesh), warm_bracket))
+        chunks.append(rollouts(avatar, chunk if devices == 1 else shard_leading(chunk, mesh), warm_bracket, steps))
     if devices > 1:
         chunks = jax.device_put(chunks, mesh.devices.flat[0])
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:count], *chunks)
 
 
-def frame_at(result: Rollout, start: int, step: int) -> Frame:
+def frame_at(result: Rollout, start: int, step: int, steps: tuple | None = None) -> Frame:
     """The Frame of rollout step `step` (1-based) of start index `start` of `rollouts`'
-    result."""
-    return jax.tree_util.tree_map(lambda x: x[start, step - 1], result.frames)
+    result, made for `steps` (None: every step)."""
+    if steps is not None and step not in steps:
+        raise ValueError(f"rollout step {step} was not kept: the rollout kept steps {steps}")
+    index = step - 1 if steps is None else steps.index(step)
+    return jax.tree_util.tree_map(lambda x: x[start, index], result.frames)
 
 
 def _decode(args, points):
@@ -236,14 +251,19 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
     # on whether arguments are committed, so a trained avatar and the untrained one of the
     # same configuration then share every compiled rollout, SDF and inside test.
     avatar = jax.device_put(avatar, jax.devices()[0] if mesh is None else mesh.devices.flat[0])
-    result = sharded_rollouts(avatar, inputs, mesh, settings.warm_bracket)
+    keep_mesh = keep_mesh or (lambda start_index, step: False)
+    extras = [[t for t in extra_steps if t not in settings.steps and keep_mesh(s, t)] for s in range(len(starts))]
+    read = {*settings.steps, *(settings.inside_steps if scan_fractions is not None else ()), *sum(extras, [])}
+    # A method that reads no history of its own computes only the steps read here; an
+    # autoregressive one must roll out every step anyway.
+    steps = None if config.autoregressive or len(read) == settings.horizon else tuple(sorted(read))
+    result = sharded_rollouts(avatar, inputs, mesh, settings.warm_bracket, steps)
     distances = None
     if config.uses_latents:
         # How far each predicted embedding lies from the training mean (RMS per component):
         # a collapse to the mean shape shows as a distance falling to zero.
         offsets_from_mean = np.asarray(result.heights - training_mean(avatar))
         distances = np.sqrt(np.mean(offsets_from_mean.reshape(len(starts), settings.horizon, -1) ** 2, axis=-1))
-    keep_mesh = keep_mesh or (lambda start_index, step: False)
     keep = np.asarray(avatar.context.extremity) < 0.5
     offsets = None if scan_fractions is None else jnp.asarray(scan_fractions.offsets, jnp.float32)
     for s, start in enumerate(int(t) for t in starts):
@@ -252,13 +272,12 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
             centers = scan_fractions.registrations[name]
             for step in settings.inside_steps:
                 points = (jnp.asarray(centers[start + step - 1], jnp.float32)[:, None, :] + offsets[None])
-                flags = np.asarray(inside_test(avatar, frame_at(result, s, step), points.reshape(-1, 3)))
+                flags = np.asarray(inside_test(avatar, frame_at(result, s, step, steps), points.reshape(-1, 3)))
                 fractions[step] = (flags.reshape(-1, len(offsets)).mean(axis=1),
                                    scan_fractions(name, start + step - 1))
-        extra = [t for t in extra_steps if t not in settings.steps and keep_mesh(s, t)]
-        for step in sorted((*settings.steps, *extra)):
+        for step in sorted((*settings.steps, *extras[s])):
             target = start + step - 1
-            surface = frame_mesh(avatar, frame_at(result, s, step), settings)
+            surface = frame_mesh(avatar, frame_at(result, s, step, steps), settings)
             distance = volume = None
             if step in settings.steps:
                 distance = np.nan

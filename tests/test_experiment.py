@@ -213,8 +213,8 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
 def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):
     """A baseline's rollout re-encodes nothing (zero heights) yet keeps every step's frame:
     head, hands and feet hold the first step's features, the rest follows the poses. The
-    trained pose run with every weight moved, so that features differ between frames; one
-    start of two steps, the shapes the experiment's evaluation compiled for."""
+    trained pose run with every weight moved, so that features differ between frames; two
+    starts of two steps, the shapes the experiment's evaluation compiled for."""
     import jax
 
     from autoavatar_jax.data.cache import Cache
@@ -228,7 +228,7 @@ def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experime
     trained, _ = load_run(tiny_experiment / "train" / "pose", cache)
     avatar = Avatar(perturbed(trained.params, 2, 1e-2), trained.context, trained.config)
     arrays = cache.arrays("chicken_wings")
-    inputs = rollout_inputs(arrays["poses"], arrays["heights"], np.array([10]), avatar.config, 2)
+    inputs = rollout_inputs(arrays["poses"], arrays["heights"], np.array([10, 6]), avatar.config, 2)
     result = rollouts(avatar, inputs)
     assert np.all(np.asarray(result.heights) == 0.0)
     features = np.asarray(result.frames.features[0])
@@ -240,6 +240,47 @@ def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experime
     frames = avatar.config.pose_frames
     unheld = jax.jit(avatar.frame)(inputs.history[0], inputs.poses[0, 1 : 1 + frames]).features
     np.testing.assert_allclose(features[1][free], np.asarray(unheld)[free], atol=1e-6)
+
+
+def test_a_pose_evaluation_computes_only_the_steps_it_reads(tiny_experiment, monkeypatch):
+    """A method that reads no history of its own rolls out only the steps the evaluation reads
+    (`model.avatar.rollout_at`): step 2 alone, with head, hands and feet held at step 1's
+    features, gives the full rollout's step-2 frame; an evaluation that reports step 2 alone
+    asks for step 2 alone and scores the full rollout's step-2 mesh."""
+    import jax
+
+    from autoavatar_jax import evaluate
+    from autoavatar_jax.configs import EvaluationConfig
+    from autoavatar_jax.metrics import scan_to_prediction_mm
+    from autoavatar_jax.model.avatar import Avatar
+
+    from helpers import perturbed
+
+    cache = Cache(tiny_experiment / "cache-smoke")
+    trained, _ = load_run(tiny_experiment / "train" / "pose", cache)
+    avatar = jax.device_put(Avatar(perturbed(trained.params, 2, 1e-2), trained.context, trained.config),
+                            jax.devices()[0])
+    arrays = cache.arrays("one_leg_jump")
+    inputs = evaluate.rollout_inputs(arrays["poses"], arrays["heights"], np.array([4, 8]), avatar.config, 2)
+    full = evaluate.rollouts(avatar, inputs)
+    second = evaluate.rollouts(avatar, inputs, steps=(2,))
+    assert second.frames.features.shape[1] == 1 and second.heights.shape == full.heights.shape
+    for start in (0, 1):
+        for got, expected in zip(jax.tree_util.tree_leaves(evaluate.frame_at(second, start, 2, (2,))),
+                                 jax.tree_util.tree_leaves(evaluate.frame_at(full, start, 2))):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="step 1 was not kept"):
+        evaluate.frame_at(second, 0, 1, (2,))
+
+    asked = []
+    rolled_out = evaluate.sharded_rollouts
+    monkeypatch.setattr(evaluate, "sharded_rollouts", lambda *args: asked.append(args[-1]) or rolled_out(*args))
+    settings = EvaluationConfig(mesh_resolution=16, steps=(2,), every=4)
+    records = list(evaluate.evaluate_sequence(avatar, cache, "one_leg_jump", 0, 12, settings))
+    assert asked == [(2,)] and [(r.start, r.step) for r in records] == [(4, 2), (8, 2)]
+    surface = evaluate.frame_mesh(avatar, evaluate.frame_at(full, 0, 2), settings)
+    expected = scan_to_prediction_mm(cache.scan("one_leg_jump", 5)[0], surface.vertices, surface.faces)
+    assert records[0].distance_mm == pytest.approx(expected, rel=1e-4)
 
 
 def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):

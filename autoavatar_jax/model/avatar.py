@@ -226,3 +226,32 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
     body = jax.checkpoint(step) if checkpoint else step
     _, (heights, kept, observed) = jax.lax.scan(body, (history, reference), jnp.arange(steps))
     return Rollout(heights, kept, observed)
+
+
+def rollout_at(avatar: Avatar, poses, history, steps: tuple, *, hold_extremities: bool = False) -> Rollout:
+    """`rollout`'s result at the 1-based steps `steps` only (a static increasing tuple), for a
+    method that reads no history of its own (not `config.autoregressive`): each of its frames
+    depends on its poses and, with hold_extremities, on the first step's features alone, so
+    the steps between are never computed. poses and history as for `rollout`; heights
+    (len(steps),N) zeros and frames leading with len(steps)."""
+    if avatar.config.autoregressive:
+        raise ValueError(f"rollout_at: {avatar.config.method} reads its own predictions; roll it out with `rollout`")
+    frames = avatar.config.pose_frames
+    count = poses.shape[0] - frames + 1
+    if not steps or list(steps) != sorted(set(steps)) or steps[0] < 1 or steps[-1] > count:
+        raise ValueError(f"rollout_at: steps must be increasing, within 1..{count}, got {steps}")
+    window = lambda step: jax.lax.dynamic_slice_in_dim(poses, step - 1, frames)  # noqa: E731
+    reference, hold, first = None, False, None
+    if hold_extremities:
+        # The first step holds nothing and becomes the reference of the later ones, as in `rollout`.
+        first = avatar.frame(history, window(1), None, False)
+        reference, hold = avatar.held_part(first), True
+    computed = [step for step in steps if first is None or step > 1]
+    kept = None
+    if computed:
+        windows = jnp.stack([window(step) for step in computed])
+        kept = jax.vmap(lambda w: avatar.frame(history, w, reference, hold))(windows)
+    if first is not None and steps[0] == 1:
+        leading = jax.tree_util.tree_map(lambda x: x[None], first)
+        kept = leading if kept is None else jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), leading, kept)
+    return Rollout(jnp.zeros((len(steps), history.shape[-1]), history.dtype), kept, None)
