@@ -8,7 +8,8 @@ python benchmarks/evaluation_cost.py [--preset quick] [--knn-queries 100000] [--
 For the first start of an evaluation sequence: the rollout to the horizon (which keeps every
 step's Frame, so what follows decodes only; with a warm bracket also the same rollout
 re-encoded with the full bracket, and how far the two rollouts' heights differ on the lines
-crossed in both), one marching-cubes mesh (and its queries against the dense grid), one
+crossed in both; for a method that reads no history also the rollout of only the steps the
+evaluation reads, side by side), one marching-cubes mesh (and its queries against the dense grid), one
 inside test of the prediction at the cube points around every registration vertex, the
 scan's inside fractions of one frame, and one scan-to-prediction distance. Each is timed
 after a warm-up call (compile excluded; the compile time of the first call is reported
@@ -165,6 +166,13 @@ def main():
     report = {"method": config.method, "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
               "warm_bracket": settings.warm_bracket,
               "horizon": settings.horizon, "rollout_s": rollout_seconds, "rollout_first_call_s": rollout_first}
+    if not config.autoregressive:
+        # What the evaluation rolls out of a method that reads no history: the steps it reads.
+        read = tuple(sorted({*settings.steps, *settings.inside_steps}))
+        _, read_first, read_seconds = _timed(lambda: rollouts(avatar, inputs, settings.warm_bracket, read),
+                                             args.repeats)
+        report.update(rollout_read_steps=list(read), rollout_read_steps_s=read_seconds,
+                      rollout_read_steps_first_call_s=read_first)
     if settings.warm_bracket > 0 and config.uses_heights:
         cold, _, cold_seconds = _timed(lambda: rollouts(avatar, inputs, 0.0), args.repeats)
         warm, full = np.asarray(result.heights), np.asarray(cold.heights)
