@@ -161,11 +161,33 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     np.testing.assert_allclose(scores["volume_change_mse"]["2"], volume, rtol=1e-5)
 
 
+def _prior_sdf_in_float64(frame, config, points):
+    """The SDF (P,) at world points (P,3) of an untrained model with the body prior, in numpy
+    float64, sharing no code with `Avatar.sdf`: its decoder starts at zero, so it is the prior
+    alone, the k nearest observers' tangent planes (scipy's k-d tree) moved along their normals
+    by their height offsets (feature channel C), blended by softmax(-(d - d0)^2 / (w + g d0)^2)."""
+    from scipy.spatial import cKDTree
+
+    root = np.asarray(frame.joint_frames, np.float64)[0]
+    local = (np.asarray(points, np.float64) - root[:3, 3]) @ root[:3, :3]
+    observers, normals = (np.asarray(a, np.float64) for a in (frame.observers, frame.observer_normals))
+    distance, index = cKDTree(observers).query(local, k=config.neighbours)
+    cosine = np.sum((local[:, None] - observers[index]) * normals[index], axis=-1) / distance
+    offsets = np.asarray(frame.features, np.float64)[:, config.feature_channels][index]
+    nearest = distance[:, :1]
+    logits = -((distance - nearest) ** 2) / (config.additions.prior_width + config.additions.prior_width_growth
+                                             * nearest) ** 2
+    weights = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    weights /= weights.sum(axis=-1, keepdims=True)
+    return np.sum(weights * (distance * cosine - offsets), axis=-1)
+
+
 def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
     """Body and Hold at step 1 of the interpolation start (frame 10 of chicken_wings): the
     untrained 'pose' and 'ours' models with the body prior, seeded as the trained runs, their
-    SDFs sampled densely on the evaluation's grid, meshed by scikit-image and scored by
-    trimesh's closest points to the scan. At this coarse grid both lie near the explicit
+    SDFs computed in float64 numpy (`_prior_sdf_in_float64`) densely on the evaluation's grid,
+    meshed by scikit-image and scored by trimesh's closest points to the scan: the row's score
+    to 0.001 mm (the two agree to about 1e-6 mm). At this coarse grid both lie near the explicit
     surfaces they stand for: the fitted body, and the body moved along its normals by the
     cached heights of frame 9."""
     import jax
@@ -193,21 +215,24 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
     grid = grid_for_box(vertices.min(0), vertices.max(0), evaluation.mesh_resolution, evaluation.mesh_margin,
                         evaluation.start_resolution)
     axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
-    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     explicit = {"body": vertices, "hold": vertices + held[:, None] * normals}
+    scores = {}
     for kind in ("body", "hold"):
         avatar = untrained_avatar(cache, untrained_config(kind, config))
         m = avatar.config
         poses = np.asarray(arrays["poses"][10 - m.pose_frames + 1 : 11])
         frame = jax.jit(avatar.frame)(np.asarray(arrays["heights"][10 - m.history : 10]), poses)
-        sdf = np.array(jax.jit(avatar.sdf)(frame, points)).reshape(grid.shape)
+        sdf = _prior_sdf_in_float64(frame, m, points).reshape(grid.shape)
         mesh_vertices, mesh_faces, _, _ = marching_cubes(sdf, 0.0, spacing=(grid.voxel,) * 3)
         mesh = trimesh.Trimesh(mesh_vertices + grid.origin, mesh_faces, process=False)
-        by_hand = 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
-        np.testing.assert_allclose(results[kind]["scan_to_pred_mm"]["1"], by_hand, rtol=2e-2, err_msg=kind)
+        scores[kind] = 1000.0 * trimesh.proximity.closest_point(mesh, scan)[1].mean()
+        assert abs(results[kind]["scan_to_pred_mm"]["1"] - scores[kind]) < 1e-3, (kind, results[kind], scores[kind])
         surface = trimesh.Trimesh(explicit[kind], np.asarray(body.faces), process=False)
         to_surface = 1000.0 * trimesh.proximity.closest_point(surface, scan)[1].mean()
-        assert abs(by_hand - to_surface) < 0.5 * grid.voxel * 1000.0, (kind, by_hand, to_surface)
+        assert abs(scores[kind] - to_surface) < 0.5 * grid.voxel * 1000.0, (kind, scores[kind], to_surface)
+    # Each row is its own model: the two scores differ by more than the tolerance above.
+    assert abs(scores["body"] - scores["hold"]) > 0.5, scores
 
 
 def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):
