@@ -377,6 +377,32 @@ def test_non_finite_steps_are_skipped(data):
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_batch_steps_along_the_mean_gradient_of_distinct_windows(data):
+    """train.batch=2: one update draws two different windows from its step's key and follows
+    the mean of their gradients. Adam's first moment after one step from a fresh state is
+    (1 - b1) g, so the gradient the update used is read back from it, magnitudes included, and
+    compared with the two windows' gradients computed one at a time."""
+    config = with_train(TINY, batch=2)
+    state, context, cache = committed(init_state(config, data.context), data.context, data.stages[1])
+    params, key = jax.tree_util.tree_map(np.asarray, (state.params, state.key))  # the step donates its input
+    after, metrics = train_step(config, 1)(state, cache, context)
+    assert bool(metrics["finite"])
+    used = [np.asarray(mu) / (1.0 - 0.9) for mu in jax.tree_util.tree_leaves(after.opt_state[0].mu)]
+    # The update's own key derivation: its sample key split into one key a window.
+    _, sample_key = jax.random.split(jax.random.wrap_key_data(key))
+    train = config.train
+    counts = PointCounts(*train.stage1_points, sigma=train.perturbation_sigma, margin=train.box_margin)
+    windows = [sample_window(k, cache, counts) for k in jax.random.split(sample_key, 2)]
+    assert np.abs(np.asarray(windows[0].surface_points) - np.asarray(windows[1].surface_points)).max() > 1e-3
+    gradient = jax.jit(jax.grad(lambda p, c, w: window_loss(p, c, w, config.model, train, 1)[0]))
+    first, second = ([np.asarray(g) for g in jax.tree_util.tree_leaves(gradient(params, context, w))] for w in windows)
+    scale = max(np.abs(g).max() for g in used)
+    assert scale > 0.0
+    for got, a, b in zip(used, first, second):
+        np.testing.assert_allclose(got, 0.5 * (a + b), rtol=1e-3, atol=1e-5 * scale)
+    assert max(np.abs(a - b).max() for a, b in zip(first, second)) > 0.1 * scale
+
+
 @pytest.fixture(scope="module")
 def rollout_setup(data):
     """'ours' untrained and live (every weight perturbed), and stage-2 windows of three and of
