@@ -47,6 +47,7 @@ __all__ = [
     "add_untied_bias",
     "SHORT_RUN_XLA_FLAGS",
     "add_workarounds_flag",
+    "add_xla_flags",
     "compile_for_short_runs",
     "conv_nhwc",
     "workarounds_choice",
@@ -107,14 +108,20 @@ def _xla_accepts(flag: str) -> bool:
     return probe.returncode == 0
 
 
+def add_xla_flags(flags, probe: bool = True) -> list[str]:
+    """Adds to ``XLA_FLAGS`` those of `flags` that it lacks and, with probe, that this XLA
+    accepts (each tried in a child process); returns the process's XLA_FLAGS as a list. Takes
+    effect only when called before jax's backend starts (its first computation or
+    `jax.devices()`)."""
+    current = os.environ.get("XLA_FLAGS", "").split()
+    current += [flag for flag in flags if flag not in current and (not probe or _xla_accepts(flag))]
+    os.environ["XLA_FLAGS"] = " ".join(current)
+    return current
+
+
 def compile_for_short_runs() -> list[str]:
-    """Adds to ``XLA_FLAGS`` those of SHORT_RUN_XLA_FLAGS that it lacks and this XLA accepts (each
-    tried in a child process); returns the process's XLA_FLAGS as a list. Takes effect only
-    when called before jax's backend starts (its first computation or `jax.devices()`)."""
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    flags += [flag for flag in SHORT_RUN_XLA_FLAGS if flag not in flags and _xla_accepts(flag)]
-    os.environ["XLA_FLAGS"] = " ".join(flags)
-    return flags
+    """`add_xla_flags` of SHORT_RUN_XLA_FLAGS, each tried first."""
+    return add_xla_flags(SHORT_RUN_XLA_FLAGS)
 
 
 def _sum_leading(x: Array, ndim: int) -> Array:

@@ -90,11 +90,10 @@ def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0, s
     heights are zeros). warm_bracket (metres, static) as for `model.avatar.rollout`
     (`EvaluationConfig.warm_bracket`). The avatar's config is static, so this compiles once
     per configuration, steps and input shapes."""
-    horizon = inputs.poses.shape[1] - avatar.config.pose_frames + 1
     if steps is not None and not avatar.config.autoregressive:
-        at = jax.vmap(functools.partial(rollout_at, avatar, steps=steps, hold_extremities=True))(*inputs)
-        return Rollout(jnp.zeros((inputs.poses.shape[0], horizon, at.heights.shape[-1]), at.heights.dtype),
-                       at.frames, None)
+        frames = jax.vmap(functools.partial(rollout_at, avatar, steps=steps, hold_extremities=True))(*inputs)
+        starts, horizon = inputs.poses.shape[0], inputs.poses.shape[1] - avatar.config.pose_frames + 1
+        return Rollout(jnp.zeros((starts, horizon, inputs.history.shape[-1]), inputs.history.dtype), frames, None)
     step = functools.partial(rollout, avatar, hold_extremities=True, warm_bracket=warm_bracket)
     result = jax.vmap(step)(inputs.poses, inputs.history)
     if steps is None:

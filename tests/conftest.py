@@ -12,7 +12,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from autoavatar_jax.cpu import compile_for_short_runs
+from autoavatar_jax.cpu import add_xla_flags, compile_for_short_runs
 from autoavatar_jax.host import keep_freed_host_memory
 
 # This process, like a command at its start, sets the allocator before jax's backend starts (autoavatar_jax.host).
@@ -24,9 +24,8 @@ keep_freed_host_memory()
 # Under pytest-xdist each worker gets one core's worth of XLA threads: two workers that each
 # ran a two-thread pool on two cores would only take turns. Workers inherit the controller's
 # flags, and each flag is added once.
-ONE_THREAD = "--xla_cpu_multi_thread_eigen=false"
-if os.environ.get("PYTEST_XDIST_WORKER") and ONE_THREAD not in os.environ.get("XLA_FLAGS", "").split():
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {ONE_THREAD}".strip()
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    add_xla_flags(["--xla_cpu_multi_thread_eigen=false"], probe=False)
 compile_for_short_runs()
 
 import jax  # noqa: E402

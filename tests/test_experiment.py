@@ -235,23 +235,31 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
     assert abs(scores["body"] - scores["hold"]) > 0.5, scores
 
 
-def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experiment):
-    """A baseline's rollout re-encodes nothing (zero heights) yet keeps every step's frame:
-    head, hands and feet hold the first step's features, the rest follows the poses. The
-    trained pose run with every weight moved, so that features differ between frames; two
-    starts of two steps, the shapes the experiment's evaluation compiled for."""
+@pytest.fixture(scope="module")
+def moved_pose(tiny_experiment):
+    """(cache, avatar): the tiny experiment's trained pose run with every weight moved, so that
+    features differ between frames, committed to the device as the evaluation commits it."""
     import jax
 
-    from autoavatar_jax.data.cache import Cache
-    from autoavatar_jax.evaluate import rollout_inputs, rollouts
     from autoavatar_jax.model.avatar import Avatar
-    from autoavatar_jax.runs import load_run
 
     from helpers import perturbed
 
     cache = Cache(tiny_experiment / "cache-smoke")
     trained, _ = load_run(tiny_experiment / "train" / "pose", cache)
     avatar = Avatar(perturbed(trained.params, 2, 1e-2), trained.context, trained.config)
+    return cache, jax.device_put(avatar, jax.devices()[0])
+
+
+def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(moved_pose):
+    """A baseline's rollout re-encodes nothing (zero heights) yet keeps every step's frame:
+    head, hands and feet hold the first step's features, the rest follows the poses (`moved_pose`);
+    two starts of two steps, the shapes the experiment's evaluation compiled for."""
+    import jax
+
+    from autoavatar_jax.evaluate import rollout_inputs, rollouts
+
+    cache, avatar = moved_pose
     arrays = cache.arrays("chicken_wings")
     inputs = rollout_inputs(arrays["poses"], arrays["heights"], np.array([10, 6]), avatar.config, 2)
     result = rollouts(avatar, inputs)
@@ -267,7 +275,7 @@ def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(tiny_experime
     np.testing.assert_allclose(features[1][free], np.asarray(unheld)[free], atol=1e-6)
 
 
-def test_a_pose_evaluation_computes_only_the_steps_it_reads(tiny_experiment, monkeypatch):
+def test_a_pose_evaluation_computes_only_the_steps_it_reads(moved_pose, monkeypatch):
     """A method that reads no history of its own rolls out only the steps the evaluation reads
     (`model.avatar.rollout_at`): step 2 alone, with head, hands and feet held at step 1's
     features, gives the full rollout's step-2 frame; an evaluation that reports step 2 alone
@@ -277,14 +285,8 @@ def test_a_pose_evaluation_computes_only_the_steps_it_reads(tiny_experiment, mon
     from autoavatar_jax import evaluate
     from autoavatar_jax.configs import EvaluationConfig
     from autoavatar_jax.metrics import scan_to_prediction_mm
-    from autoavatar_jax.model.avatar import Avatar
 
-    from helpers import perturbed
-
-    cache = Cache(tiny_experiment / "cache-smoke")
-    trained, _ = load_run(tiny_experiment / "train" / "pose", cache)
-    avatar = jax.device_put(Avatar(perturbed(trained.params, 2, 1e-2), trained.context, trained.config),
-                            jax.devices()[0])
+    cache, avatar = moved_pose
     arrays = cache.arrays("one_leg_jump")
     inputs = evaluate.rollout_inputs(arrays["poses"], arrays["heights"], np.array([4, 8]), avatar.config, 2)
     full = evaluate.rollouts(avatar, inputs)

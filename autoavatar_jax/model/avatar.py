@@ -228,12 +228,12 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
     return Rollout(heights, kept, observed)
 
 
-def rollout_at(avatar: Avatar, poses, history, steps: tuple, *, hold_extremities: bool = False) -> Rollout:
-    """`rollout`'s result at the 1-based steps `steps` only (a static increasing tuple), for a
+def rollout_at(avatar: Avatar, poses, history, steps: tuple, *, hold_extremities: bool = False) -> Frame:
+    """`rollout`'s frames at the 1-based steps `steps` only (a static increasing tuple), for a
     method that reads no history of its own (not `config.autoregressive`): each of its frames
     depends on its poses and, with hold_extremities, on the first step's features alone, so
-    the steps between are never computed. poses and history as for `rollout`; heights
-    (len(steps),N) zeros and frames leading with len(steps)."""
+    the steps between are never computed. poses and history as for `rollout`; a Frame whose
+    leaves lead with len(steps)."""
     if avatar.config.autoregressive:
         raise ValueError(f"rollout_at: {avatar.config.method} reads its own predictions; roll it out with `rollout`")
     frames = avatar.config.pose_frames
@@ -254,4 +254,4 @@ def rollout_at(avatar: Avatar, poses, history, steps: tuple, *, hold_extremities
     if first is not None and steps[0] == 1:
         leading = jax.tree_util.tree_map(lambda x: x[None], first)
         kept = leading if kept is None else jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), leading, kept)
-    return Rollout(jnp.zeros((len(steps), history.shape[-1]), history.dtype), kept, None)
+    return kept
