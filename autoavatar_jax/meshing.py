@@ -12,8 +12,9 @@ crosses marching cubes sees the values a dense evaluation gives: the mesh equals
 Conventions: a `GridSpec` is isotropic; grid point (i,j,k) lies at origin + voxel * (i,j,k) and
 value volumes are indexed [i,j,k] (x,y,z). With L refinement levels, level l (0 coarsest, L the
 final grid) has a stride of 2**(L-l) final-grid points and its cells are indexed in its own units.
-The SDF is called as sdf(sdf_args, points) with points (chunk,3) float32 and returns (chunk,); it
-must be pointwise (each value depends on its own point only), as chunking and padding assume.
+The SDF is called as sdf(sdf_args, points) with points (P,3) float32 and returns (P,), P one of a
+few chunk sizes (`chunk_sizes`); it must be pointwise (each value depends on its own point only),
+as chunking and padding assume.
 """
 
 from __future__ import annotations
@@ -97,30 +98,46 @@ def grid_for_box(lower, upper, resolution: int, margin: float = 0.1, start_resol
 
 @functools.lru_cache(maxsize=16)
 def _jitted(sdf: Callable) -> Callable:
-    # One compiled function per SDF callable, since every chunk of every frame has the same
-    # shapes. lru_cache hashes bound methods by function and instance, so they hit too (a
+    # One jitted function per SDF callable, compiled once per chunk size whatever the frame.
+    # lru_cache hashes bound methods by function and instance, so they hit too (a
     # WeakKeyDictionary would drop them at once), and its bound limits the closures kept alive.
     return jax.jit(lambda args, pts: sdf(args, pts))
 
 
+# A level's last chunk is padded to a power of two from this size up: a small level then
+# costs about what it holds (coarse levels hold a few thousand points), and at most
+# log2(chunk / SMALLEST_CHUNK) + 1 call sizes compile.
+SMALLEST_CHUNK = 2048
+
+
+def chunk_sizes(count: int, chunk: int) -> list[int]:
+    """The point counts of the calls that evaluate `count` points: as many full chunks as fit,
+    then the rest padded to the next power of two (at least SMALLEST_CHUNK, at most chunk)."""
+    full, rest = divmod(count, chunk)
+    tail = [min(chunk, max(SMALLEST_CHUNK, 1 << (rest - 1).bit_length()))] if rest else []
+    return [chunk] * full + tail
+
+
 def _evaluate(sdf, sdf_args, grid: GridSpec, ids: np.ndarray, chunk: int) -> np.ndarray:
-    """ids (P,) int64 flat grid point indices -> (P,) float32 SDF values, in chunks of `chunk`."""
+    """ids (P,) int64 flat grid point indices -> (P,) float32 SDF values, in calls of
+    `chunk_sizes(P, chunk)` points."""
     if ids.size == 0:
         return np.empty(0, np.float32)
     fn = _jitted(sdf)
-    num_chunks = -(-ids.size // chunk)
-    # Padding with a real grid point keeps the shape fixed and the SDF finite.
-    padded = np.full(num_chunks * chunk, ids[0], np.int64)
+    sizes = chunk_sizes(ids.size, chunk)
+    # Padding with a real grid point keeps the shapes fixed and the SDF finite.
+    padded = np.full(sum(sizes), ids[0], np.int64)
     padded[: ids.size] = ids
-    outputs = []
-    for c in range(num_chunks):
-        index = np.stack(np.unravel_index(padded[c * chunk : (c + 1) * chunk], grid.shape), axis=-1)
+    outputs, first = [], 0
+    for size in sizes:
+        index = np.stack(np.unravel_index(padded[first : first + size], grid.shape), axis=-1)
         points = (grid.origin + index * grid.voxel).astype(np.float32)
         out = fn(sdf_args, points)
-        if c == 0 and getattr(out, "shape", None) != (chunk,):
+        if getattr(out, "shape", None) != (size,):
             shape = getattr(out, "shape", type(out).__name__)
-            raise ValueError(f"sdf must return shape (chunk,) = ({chunk},) for points ({chunk}, 3), got {shape}")
+            raise ValueError(f"sdf must return shape ({size},) for points ({size}, 3), got {shape}")
         outputs.append(out)  # left on the device so the next chunk's dispatch overlaps this one
+        first += size
     values = np.concatenate([np.asarray(o, np.float32) for o in outputs])[: ids.size]
     bad = ~np.isfinite(values)
     if bad.any():

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from autoavatar_jax.meshing import GridSpec, dense_mesh, grid_for_box, mesh_sdf
+from autoavatar_jax.meshing import SMALLEST_CHUNK, GridSpec, chunk_sizes, dense_mesh, grid_for_box, mesh_sdf
 
 CENTRE = np.array([0.02, -0.01, 0.03])
 
@@ -106,6 +106,33 @@ def test_frames_with_new_args_never_retrace():
         volumes.append(trimesh.Trimesh(result.vertices, result.faces, process=False).volume)
     assert traces == [(1000, 3)]
     np.testing.assert_allclose(volumes, [4 / 3 * np.pi * r**3 for r in (0.2, 0.25, 0.3)], rtol=0.05)
+
+
+def test_a_level_is_evaluated_in_calls_about_its_own_size():
+    """Full chunks, then the rest padded to a power of two: the level sizes of a 128^3 body mesh
+    (1530, 5920, 21199, 72076 points) take 2048, 8192, 32768 and 32768 + 32768 + 8192 points
+    instead of a whole chunk each."""
+    assert SMALLEST_CHUNK == 2048
+    assert [chunk_sizes(n, 32768) for n in (1530, 5920, 21199, 72076)] == [
+        [2048], [8192], [32768], [32768, 32768, 8192]]
+    assert chunk_sizes(0, 32768) == [] and chunk_sizes(65536, 32768) == [32768, 32768]
+    assert chunk_sizes(1, 32768) == [2048] and chunk_sizes(2049, 32768) == [4096]
+    # A chunk below the smallest size, or not a power of two, bounds every call.
+    assert chunk_sizes(700, 1000) == [1000] and chunk_sizes(2500, 3000) == [3000]
+    assert chunk_sizes(7000, 3000) == [3000, 3000, 2048]
+
+    traces = []
+
+    def counted_sphere(args, points):
+        traces.append(points.shape[0])
+        return sphere_sdf(args, points)
+
+    grid = sphere_grid(0.3, 64)
+    for radius in (0.3, 0.25):
+        result = mesh_sdf(counted_sphere, sphere_args(radius), grid, chunk=8192)
+        assert_same_mesh(result, dense_mesh(sphere_sdf, sphere_args(radius), grid))
+    # Each size traced once, for both frames; at most four sizes from 2048 to 8192.
+    assert len(traces) == len(set(traces)) >= 2 and set(traces) <= {2048, 4096, 8192}, traces
 
 
 def test_no_sign_change_gives_an_empty_mesh_with_queries_counted():
