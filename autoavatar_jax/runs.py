@@ -186,8 +186,7 @@ class Checkpoints:
         self.manager.save(int(state.step), args=ocp.args.StandardSave(named_leaves(state)))
         self.manager.wait_until_finished()
 
-    def _check(self, step: int, expected: dict) -> None:
-        saved = self.manager.item_metadata(step)
+    def _check(self, step: int, saved, expected: dict) -> None:
         where = f"{self.directory / str(step)}"
         missing, unexpected = sorted(set(expected) - set(saved)), sorted(set(saved) - set(expected))
         if missing or unexpected:
@@ -209,11 +208,13 @@ class Checkpoints:
         skipped = []
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
-                names = _saved_as(self.manager.item_metadata(step), expected)
-                saved = {names[k][0]: v if names[k][1] == tuple(v.shape) else jax.ShapeDtypeStruct(names[k][1], v.dtype)
-                         for k, v in expected.items()}
-                self._check(step, saved)
-                restored = self.manager.restore(step, args=ocp.args.StandardRestore(saved))
+                # Read once: orbax opens every array to report its shape (a quarter of a restore).
+                metadata = self.manager.item_metadata(step)
+                names = _saved_as(metadata, expected)
+                wanted = {name: v if shape == tuple(v.shape) else jax.ShapeDtypeStruct(shape, v.dtype)
+                          for (name, shape), v in ((names[k], v) for k, v in expected.items())}
+                self._check(step, metadata, wanted)
+                restored = self.manager.restore(step, args=ocp.args.StandardRestore(wanted))
             except ConfigurationMismatch:
                 raise
             except Exception as error:  # orbax and tensorstore raise many kinds for damaged files
