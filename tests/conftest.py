@@ -7,6 +7,7 @@ then compile it once, and nothing is left behind or read from an earlier run.
 """
 
 import fcntl
+import gc
 import os
 import shutil
 import tempfile
@@ -27,6 +28,9 @@ keep_freed_host_memory()
 if os.environ.get("PYTEST_XDIST_WORKER"):
     add_xla_flags(["--xla_cpu_multi_thread_eigen=false"], probe=False)
 compile_for_short_runs()
+# Tracing makes many short-lived objects; at the collector's default thresholds a fifth of
+# tracing a training update goes to collections (docs/experiments.md, section 6).
+gc.set_threshold(100_000, 50, 100)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
