@@ -187,6 +187,7 @@ class Checkpoints:
         self.manager.wait_until_finished()
 
     def _check(self, step: int, saved, expected: dict) -> None:
+        """Refuses a step whose item metadata `saved` has other keys or shapes than `expected`."""
         where = f"{self.directory / str(step)}"
         missing, unexpected = sorted(set(expected) - set(saved)), sorted(set(saved) - set(expected))
         if missing or unexpected:
@@ -208,11 +209,12 @@ class Checkpoints:
         skipped = []
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
-                # Read once: orbax opens every array to report its shape (a quarter of a restore).
+                # Read once: orbax opens every array to report its shape (a fifth of a restore).
                 metadata = self.manager.item_metadata(step)
-                names = _saved_as(metadata, expected)
-                wanted = {name: v if shape == tuple(v.shape) else jax.ShapeDtypeStruct(shape, v.dtype)
-                          for (name, shape), v in ((names[k], v) for k, v in expected.items())}
+                names, wanted = _saved_as(metadata, expected), {}
+                for key, leaf in expected.items():
+                    name, shape = names[key]
+                    wanted[name] = leaf if shape == tuple(leaf.shape) else jax.ShapeDtypeStruct(shape, leaf.dtype)
                 self._check(step, metadata, wanted)
                 restored = self.manager.restore(step, args=ocp.args.StandardRestore(wanted))
             except ConfigurationMismatch:
