@@ -227,6 +227,14 @@ class StepRecord:
         return self.distance_mm is not None
 
 
+def steps_to_compute(config: ModelConfig, settings: EvaluationConfig, inside: bool, extra=()) -> tuple | None:
+    """The 1-based rollout steps an evaluation reads (the reported ones, the inside test's when
+    `inside`, and `extra`) for `rollouts`' steps, or None (every step): a method that reads no
+    history of its own computes only those, an autoregressive one must roll out every step."""
+    read = {*settings.steps, *(settings.inside_steps if inside else ()), *extra}
+    return None if config.autoregressive or len(read) == settings.horizon else tuple(sorted(read))
+
+
 def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop: int, settings: EvaluationConfig,
                       scan_fractions: ScanFractions | None = None,
                       keep_mesh: Callable[[int, int], bool] | None = None, extra_steps: tuple = (),
@@ -252,10 +260,7 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
     avatar = jax.device_put(avatar, jax.devices()[0] if mesh is None else mesh.devices.flat[0])
     keep_mesh = keep_mesh or (lambda start_index, step: False)
     extras = [[t for t in extra_steps if t not in settings.steps and keep_mesh(s, t)] for s in range(len(starts))]
-    read = {*settings.steps, *(settings.inside_steps if scan_fractions is not None else ()), *sum(extras, [])}
-    # A method that reads no history of its own computes only the steps read here; an
-    # autoregressive one must roll out every step anyway.
-    steps = None if config.autoregressive or len(read) == settings.horizon else tuple(sorted(read))
+    steps = steps_to_compute(config, settings, scan_fractions is not None, sum(extras, []))
     result = sharded_rollouts(avatar, inputs, mesh, settings.warm_bracket, steps)
     distances = None
     if config.uses_latents:

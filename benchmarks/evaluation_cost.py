@@ -9,8 +9,8 @@ For the first start of an evaluation sequence: the rollout to the horizon (which
 step's Frame, so what follows decodes only; with a warm bracket also the same rollout
 re-encoded with the full bracket, and how far the two rollouts' heights differ on the lines
 crossed in both; for a method that reads no history also the rollout of only the steps the
-evaluation reads, side by side), one marching-cubes mesh (and its queries against the dense grid), one
-inside test of the prediction at the cube points around every registration vertex, the
+evaluation reads, side by side), one marching-cubes mesh (and its queries against the dense
+grid), one inside test of the prediction at the cube points around every registration vertex, the
 scan's inside fractions of one frame, and one scan-to-prediction distance. Each is timed
 after a warm-up call (compile excluded; the compile time of the first call is reported
 apart).
@@ -52,6 +52,7 @@ from autoavatar_jax.evaluate import (
     rollout_inputs,
     rollouts,
     start_frames,
+    steps_to_compute,
 )
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
 from autoavatar_jax.model import features as F
@@ -166,9 +167,9 @@ def main():
     report = {"method": config.method, "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
               "warm_bracket": settings.warm_bracket,
               "horizon": settings.horizon, "rollout_s": rollout_seconds, "rollout_first_call_s": rollout_first}
-    if not config.autoregressive:
+    read = steps_to_compute(config, settings, inside=True)
+    if read is not None:
         # What the evaluation rolls out of a method that reads no history: the steps it reads.
-        read = tuple(sorted({*settings.steps, *settings.inside_steps}))
         _, read_first, read_seconds = _timed(lambda: rollouts(avatar, inputs, settings.warm_bracket, read),
                                              args.repeats)
         report.update(rollout_read_steps=list(read), rollout_read_steps_s=read_seconds,
