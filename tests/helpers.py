@@ -1,9 +1,16 @@
 """Small helpers shared by the test modules."""
 
 import contextlib
+import functools
 
 import jax
 import numpy as np
+
+# A test's own programs (references, initialisations, gradients to compare) run once or a few
+# times, so they are compiled by LLVM at -O0: half the compile time of -O1, the code slower
+# (docs/experiments.md, section 6). The project's programs keep their optimisation. Only for a
+# jit called from Python: XLA takes compiler options for a whole program, not a nested one.
+jit_once = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 
 def perturbed(params, seed: int, scale: float):

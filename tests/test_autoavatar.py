@@ -21,7 +21,7 @@ from autoavatar_jax.model.latent import LATENT_METHODS
 from autoavatar_jax.model.losses import igr_loss, sdf_and_gradient
 from autoavatar_jax.runs import EARLIER_DECODER_NAMES, Checkpoints, TrainState
 
-from helpers import perturbed
+from helpers import jit_once, perturbed
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def prior_model(context16, small_body):
     net = AutoAvatar(config)
     heights = jnp.zeros((config.history, model.num_vertices))
     poses = jnp.zeros((config.pose_frames, 75))
-    return config, net, jax.jit(net.init)(jax.random.key(0), context16, heights, poses)
+    return config, net, jit_once(net.init)(jax.random.key(0), context16, heights, poses)
 
 
 def with_additions(config: ModelConfig, **changes) -> ModelConfig:
@@ -97,7 +97,7 @@ def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body
     heights = 0.01 * jax.random.normal(jax.random.key(0), (config.history, n))
     poses = 0.2 * jax.random.normal(jax.random.key(1), (frames, 75))
     queries = model.v_template[:: n // 64][:64] + 0.01
-    params = perturbed(jax.jit(net.init)(jax.random.key(3), context16, heights, poses), 4, 1e-2)
+    params = perturbed(jit_once(net.init)(jax.random.key(3), context16, heights, poses), 4, 1e-2)
     # One variant per input: the base, heights moved, then each pose's rotations moved in turn
     # (joints 1-23, so the root frame and hence the decoder's geometry stay put).
     bend = jnp.zeros(75).at[6:].set(0.3)
@@ -105,7 +105,7 @@ def test_every_method_reads_exactly_its_own_inputs(method, context16, small_body
     variants_p = jnp.stack([poses, poses] + [poses.at[i].add(bend) for i in range(frames)])
 
     # The parameters and the context are arguments: as constants XLA would fold what it can of the network.
-    @jax.jit
+    @jit_once
     def features_and_sdf(params, context, h, p):
         avatar = Avatar(params, context, config)
         features = avatar.features(h, p)
@@ -147,7 +147,7 @@ def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
     t = after.mean(0) - before.mean(0) @ r.T
     np.testing.assert_allclose(after, before @ r.T + t, atol=1e-5)
     queries = before[:: n // 200][:200] + 0.02 * np.asarray(jax.random.normal(jax.random.key(3), (200, 3)))
-    sdf = jax.jit(lambda pose, points: frame_sdf(decoder, posed_frame(context16, pose, features), points,
+    sdf = jit_once(lambda pose, points: frame_sdf(decoder, posed_frame(context16, pose, features), points,
                                                  config.neighbours))
     expected = np.asarray(sdf(rest, jnp.asarray(queries, jnp.float32)))
     got = np.asarray(sdf(moved, jnp.asarray(queries @ r.T + t, jnp.float32)))
@@ -168,7 +168,7 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_autodiff_of_the_sdf(context
     n = model.num_vertices
     heights = 0.005 * jax.random.normal(jax.random.key(0), (config.history, n))
     poses = 0.2 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
-    frame = jax.jit(Avatar.frame)(Avatar(params, context16, config), heights, poses)
+    frame = jit_once(Avatar.frame)(Avatar(params, context16, config), heights, poses)
     on_body = model.v_template[:: n // 96][:96]
     points = jnp.concatenate([on_body, on_body + 0.03 * jax.random.normal(jax.random.key(3), on_body.shape)])
     normals = jax.random.normal(jax.random.key(4), (96, 3))
@@ -179,7 +179,7 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_autodiff_of_the_sdf(context
     def fast(params, frame, points):
         return Avatar(params, context16, config).sdf_and_gradient(frame, points)
 
-    @jax.jit
+    @jit_once
     def both(params, frame, points, normals):
         def loss_gradient(values_and_gradients):
             def loss(params, features):
@@ -211,11 +211,11 @@ def test_prior_extremities_keep_head_hands_and_feet_at_the_prior(context16, smal
     latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
     heights = jnp.zeros((config.history, n)).at[-1].set(latest)
     poses = 0.2 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
-    untrained = jax.jit(net.init)(jax.random.key(0), context16, heights, poses)
+    untrained = jit_once(net.init)(jax.random.key(0), context16, heights, poses)
     live = perturbed(untrained, 6, 3e-2)
     points = model.v_template + 0.005 * jax.random.normal(jax.random.key(2), model.v_template.shape)
 
-    @jax.jit
+    @jit_once
     def evaluate(params):
         avatar = Avatar(params, context16, config)
         frame = avatar.frame(heights, poses)
@@ -253,7 +253,7 @@ def test_body_prior_starts_at_the_body(context16, small_body, prior_model):
     normals = np.asarray(vertex_normals(model.v_template, model.faces))
     offsets = jnp.array([-0.01, 0.0, 0.01])
 
-    @jax.jit
+    @jit_once
     def at_offsets(params):
         avatar = Avatar(params, context16, config)
         points = vertices[None] + offsets[:, None, None] * normals[None]
@@ -309,7 +309,7 @@ def test_the_unet_gradient_is_first_order_at_initialisation(context16, small_bod
         avatar = Avatar(params, context16, config)
         return jnp.mean(avatar.sdf(avatar.frame(heights, poses), points) ** 2)
 
-    gradient = jax.jit(jax.grad(loss))(params)["params"]
+    gradient = jit_once(jax.grad(loss))(params)["params"]
     unet = jax.tree_util.tree_leaves(gradient["unet"])
     assert sum(float(jnp.sum(g**2)) for g in unet) > 0.0
     # The decoder's path is second order at step 0: only its last layer moves.
@@ -355,7 +355,7 @@ def test_calibrated_prior_gives_back_the_heights_it_holds(small_body):
             method_config = dataclasses.replace(config, method=method)
             if method not in parameters:
                 net = AutoAvatar(method_config)
-                parameters[method] = jax.jit(net.init)(jax.random.key(0), context, heights, poses)
+                parameters[method] = jit_once(net.init)(jax.random.key(0), context, heights, poses)
             uncalibrated = dataclasses.replace(context, prior_bias=jnp.zeros((2, n)))
             reencoded, reencoded_uncalibrated = (np.asarray(_reencode(method_config, parameters[method], c, heights,
                                                                       poses)) for c in (context, uncalibrated))
@@ -386,9 +386,9 @@ def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context
     latest = 0.01 * (1.0 + 0.5 * jnp.sin(5.0 * model.v_template[:, 0]))
     heights = jnp.zeros((config.history, n)).at[-1].set(latest)
     poses = jnp.zeros((config.pose_frames, 75))
-    params = jax.jit(retaining.init)(jax.random.key(0), context16, heights, poses)
+    params = jit_once(retaining.init)(jax.random.key(0), context16, heights, poses)
     assert params["params"]["unet"]["out_conv"]["bias"].shape == (config.feature_channels + 2,)
-    encode = jax.jit(lambda params, heights: retaining.apply(params, context16, heights, poses, method="features"))
+    encode = jit_once(lambda params, heights: retaining.apply(params, context16, heights, poses, method="features"))
     np.testing.assert_allclose(encode(params, heights)[:, -1], latest, atol=1e-7)
 
     bias = 0.02
@@ -402,7 +402,7 @@ def test_learned_retention_starts_at_holding_and_scales_the_held_heights(context
         Additions(body_prior=False, learned_retention=True)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(jit_once, static_argnums=0)
 def _features_of_an_untrained_unet(config, params, context, heights, poses):
     """`AutoAvatar.features` of config with the UNet's output replaced by the zeros an untrained
     UNet writes (its output convolution starts at zero), and the UV maps (T,S,S,98) that the
@@ -487,7 +487,7 @@ def test_the_sdf_reads_the_configured_neighbours_and_prior_blend(context16, smal
     blends = ((0.005, 0.1), (0.02, 0.0), (0.005, 0.5))
     configs = (nearest, *(with_additions(config, prior_width=w, prior_width_growth=g) for w, g in blends))
 
-    @jax.jit
+    @jit_once
     def frame_and_sdfs(features):
         frame = posed_frame(context16, jnp.zeros(75), features)
         points = frame.vertices[::10] + away * frame.normals[::10]

@@ -28,7 +28,7 @@ from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.decoder import init_decoder
 from autoavatar_jax.model.frame import encode_heights, freeze_extremities, posed_frame
 
-from helpers import perturbed
+from helpers import jit_once, perturbed
 
 
 def test_start_frames_bookkeeping():
@@ -50,7 +50,7 @@ def _live_avatar(small_body, method):
     config = ModelConfig(method=method, uv_resolution=16, neighbours=8, decoder_hidden=32)
     context = build_context(model, layout, config)
     n = model.num_vertices
-    params = jax.jit(AutoAvatar(config).init)(jax.random.key(0), context, jnp.zeros((3, n)),
+    params = jit_once(AutoAvatar(config).init)(jax.random.key(0), context, jnp.zeros((3, n)),
                                               jnp.zeros((config.pose_frames, 75)))
     return Avatar(perturbed(params, 1, 1e-2), context, config)
 
@@ -81,7 +81,7 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
     net = AutoAvatar(config)
     queries = jnp.asarray(context.body.v_template[::40] + 0.01)
 
-    @jax.jit
+    @jit_once
     def by_hand(history, window, first, frozen):
         features = net.apply(params, context, history, window, method=AutoAvatar.features)
         features = jnp.where(frozen, freeze_extremities(features, first, context.extremity), features)
@@ -89,7 +89,7 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
         sdf = lambda points: avatar.sdf(frame, points)  # noqa: E731
         return features, encode_heights(sdf, frame.vertices, frame.normals, config), sdf(queries)
 
-    decoded = jax.jit(lambda frame: avatar.sdf(frame, queries))
+    decoded = jit_once(lambda frame: avatar.sdf(frame, queries))
     history = heights[3:6]
     first = jnp.zeros((n, result.frames.features.shape[-1]))
     for k in range(horizon):
@@ -104,7 +104,7 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
         history = jnp.concatenate([history[1:], predicted[1, k][None]], axis=0)
     assert float(jnp.abs(predicted[1, 1] - predicted[1, 0]).max()) > 1e-4
     # Re-encoding a kept frame gives back the rollout's heights of that step.
-    np.testing.assert_allclose(jax.jit(avatar.encode)(frame_at(result, 1, 2)), predicted[1, 1], atol=5e-5)
+    np.testing.assert_allclose(jit_once(avatar.encode)(frame_at(result, 1, 2)), predicted[1, 1], atol=5e-5)
 
 
 def test_starts_pad_to_a_few_sizes_that_share_one_compiled_rollout(live_avatar, monkeypatch):
@@ -153,18 +153,18 @@ def test_warm_bracketed_encoding_equals_the_full_bracket_on_the_body_prior(small
         offsets = 0.004 + 0.003 * np.sin(12.0 * rest[:, 1] + phase) * np.cos(9.0 * rest[:, 0])
         features = np.zeros((model.num_vertices, channels), np.float32)
         features[:, -1] = offsets
-        return jax.jit(posed_frame)(context, pose, jnp.asarray(features))
+        return jit_once(posed_frame)(context, pose, jnp.asarray(features))
 
     before, after = frame(1, 0.0), frame(2, 0.4)
-    full_bracket = jax.jit(lambda frame: avatar.encode(frame))
-    warm_bracket = jax.jit(lambda frame, guess: avatar.encode(frame, guess, 0.005))
+    full_bracket = jit_once(lambda frame: avatar.encode(frame))
+    warm_bracket = jit_once(lambda frame, guess: avatar.encode(frame, guess, 0.005))
     guess = full_bracket(before)
     full, warm = np.asarray(full_bracket(after)), np.asarray(warm_bracket(after, guess))
     assert np.ptp(warm - np.asarray(guess)) > 2e-3  # the surface moved
     # Where the k-NN's switching neighbours make the SDF jump, a line can cross twice within a
     # millimetre; either crossing is a root.
     assert np.mean(np.abs(warm - full) > 2e-5) < 1e-3
-    crossing = jax.jit(lambda dh: avatar.sdf(after, after.vertices + (warm + dh)[:, None] * after.normals))
+    crossing = jit_once(lambda dh: avatar.sdf(after, after.vertices + (warm + dh)[:, None] * after.normals))
     assert bool(jnp.all((crossing(-2e-5) < 0) & (crossing(2e-5) >= 0)))
 
 

@@ -13,7 +13,7 @@ from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.runs import load_run
 from experiments import dfaust, report
 
-from helpers import count_writes
+from helpers import count_writes, jit_once
 
 # The smoke (and quick) preset's additions to the paper in the Ours and Pose rows.
 OURS_ADDITIONS = ["hold prior", "prior on head/hands/feet", "learned retention", "dPose x60"]
@@ -86,7 +86,6 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     so the steps are frames 10 and 11), recomputed from the trained run: a rollout written out
     here, dense marching-cubes meshes and trimesh's closest points to the scans of those
     frames. A wrong pairing of step, start and scan frame would miss by a frame's motion."""
-    import jax
     import jax.numpy as jnp
     from skimage.measure import marching_cubes
 
@@ -109,7 +108,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
         frame = posed_frame(context, pose, features)
         return lambda points: avatar.sdf(frame, points)
 
-    features_of = jax.jit(lambda params, history, window: net.apply(params, context, history, window,
+    features_of = jit_once(lambda params, history, window: net.apply(params, context, history, window,
                                                                     method=AutoAvatar.features))
     encode = lambda history, window: features_of(params, history, window)  # noqa: E731
     # Step 1 predicts frame 10 from the ground truth of frames 7-9; step 2 frame 11 from 8, 9
@@ -119,11 +118,11 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     first = encode(heights[7:10], poses[7:11])
     sdf1 = sdf_of(first, poses[10])
     posed = posed_frame(context, poses[10], first)
-    predicted = jax.jit(lambda: encode_heights(sdf1, posed.vertices, posed.normals, model_config,
+    predicted = jit_once(lambda: encode_heights(sdf1, posed.vertices, posed.normals, model_config,
                                                heights[9], settings.warm_bracket))()
     second = encode(jnp.concatenate([heights[8:10], predicted[None]]), poses[8:12])
     second = freeze_extremities(second, first, context.extremity)
-    sdf1, sdf2 = jax.jit(sdf1), jax.jit(sdf_of(second, poses[11]))
+    sdf1, sdf2 = jit_once(sdf1), jit_once(sdf_of(second, poses[11]))
 
     assert settings.mesh_resolution == 32
     scores = json.loads((out / "results.json").read_text())["interpolation"]["ours"]
@@ -190,7 +189,6 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
     to 0.001 mm (the two agree to about 1e-6 mm). At this coarse grid both lie near the explicit
     surfaces they stand for: the fitted body, and the body moved along its normals by the
     cached heights of frame 9."""
-    import jax
     from skimage.measure import marching_cubes
 
     from autoavatar_jax.body.model import pose_body
@@ -222,7 +220,7 @@ def test_the_untrained_rows_recomputed_by_hand(tiny_experiment):
         avatar = untrained_avatar(cache, untrained_config(kind, config))
         m = avatar.config
         poses = np.asarray(arrays["poses"][10 - m.pose_frames + 1 : 11])
-        frame = jax.jit(avatar.frame)(np.asarray(arrays["heights"][10 - m.history : 10]), poses)
+        frame = jit_once(avatar.frame)(np.asarray(arrays["heights"][10 - m.history : 10]), poses)
         sdf = _prior_sdf_in_float64(frame, m, points).reshape(grid.shape)
         mesh_vertices, mesh_faces, _, _ = marching_cubes(sdf, 0.0, spacing=(grid.voxel,) * 3)
         mesh = trimesh.Trimesh(mesh_vertices + grid.origin, mesh_faces, process=False)
@@ -255,7 +253,6 @@ def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(moved_pose):
     """A baseline's rollout re-encodes nothing (zero heights) yet keeps every step's frame:
     head, hands and feet hold the first step's features, the rest follows the poses (`moved_pose`);
     two starts of two steps, the shapes the experiment's evaluation compiled for."""
-    import jax
 
     from autoavatar_jax.evaluate import rollout_inputs, rollouts
 
@@ -271,7 +268,7 @@ def test_a_pose_rollout_holds_the_extremities_and_reads_no_heights(moved_pose):
     np.testing.assert_array_equal(features[1][held], features[0][held])
     assert np.abs(features[1][free] - features[0][free]).max() > 1e-4
     frames = avatar.config.pose_frames
-    unheld = jax.jit(avatar.frame)(inputs.history[0], inputs.poses[0, 1 : 1 + frames]).features
+    unheld = jit_once(avatar.frame)(inputs.history[0], inputs.poses[0, 1 : 1 + frames]).features
     np.testing.assert_allclose(features[1][free], np.asarray(unheld)[free], atol=1e-6)
 
 

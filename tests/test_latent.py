@@ -17,7 +17,7 @@ from autoavatar_jax.model.fitting import embedding_loss, fit_embeddings, frame_p
 from autoavatar_jax.runs import load_run
 from autoavatar_jax.train import train
 
-from helpers import perturbed
+from helpers import jit_once, perturbed
 
 LATENT = get_config(
     "smoke", model=dict(method="g_embed", uv_resolution=16, global_embedding=16, additions=None),
@@ -34,8 +34,8 @@ def test_every_input_of_each_predictor_reaches_its_output():
     mlp = latent.GlobalPredictor(8)
     # Jitted, as every model call here: op by op, flax's init and the gradient dispatch (and
     # compile) each operation on its own, ten times the cost of one program.
-    params = jax.jit(mlp.init)(jax.random.key(0), history, poses)
-    gradients = jax.jit(jax.grad(lambda p, h, x: jnp.sum(mlp.apply(p, h, x) ** 2), argnums=(1, 2)))(
+    params = jit_once(mlp.init)(jax.random.key(0), history, poses)
+    gradients = jit_once(jax.grad(lambda p, h, x: jnp.sum(mlp.apply(p, h, x) ** 2), argnums=(1, 2)))(
         params, history, poses)
     # Every history embedding, the predicted frame's rotations, every earlier pose's (through the derivatives).
     assert all(float(jnp.abs(gradients[0][t]).max()) > 0 for t in range(3))
@@ -45,10 +45,10 @@ def test_every_input_of_each_predictor_reaches_its_output():
     maps = (jnp.asarray(rng.standard_normal((16, 16, 92)), jnp.float32),
             jnp.asarray(rng.standard_normal((3, 16, 16, 98)), jnp.float32),
             jnp.asarray(rng.standard_normal((3, 4, 4, 4)), jnp.float32))
-    params = jax.jit(unet.init)(jax.random.key(1), *maps)
+    params = jit_once(unet.init)(jax.random.key(1), *maps)
     # The UNet's output layer starts at zero (as the paper's); a live one shows the paths.
     params = perturbed(params, 2, 0.05)
-    out, (pose_grad, derivative_grad, history_grad) = jax.jit(
+    out, (pose_grad, derivative_grad, history_grad) = jit_once(
         jax.value_and_grad(lambda p, *m: jnp.sum(unet.apply(p, *m)), argnums=(1, 2, 3)))(params, *maps)
     assert jax.eval_shape(unet.apply, params, *maps).shape == (4, 4, 4)
     assert float(jnp.abs(pose_grad).max()) > 0
@@ -86,12 +86,12 @@ def test_test_time_fitting_recovers_an_unseen_frame_better_than_the_mean(latent_
     arrays = cache.arrays(name)
     frame = first + 3
     pool, normals = jnp.asarray(arrays["points"][frame]), jnp.asarray(arrays["normals"][frame])
-    points = jax.jit(frame_points, static_argnums=3)(jax.random.key(0), pool, normals, (128, 128, 64))
+    points = jit_once(frame_points, static_argnums=3)(jax.random.key(0), pool, normals, (128, 128, 64))
     pose = jnp.asarray(arrays["poses"][frame])
     mean = training_mean(avatar)
     stacked = jax.tree_util.tree_map(lambda x: x[None], points)
     fitted, losses = fit_embeddings(avatar, pose[None], stacked, mean, steps=30, learning_rate=1e-2)
-    at_mean = float(jax.jit(embedding_loss)(avatar, mean, pose, points))
+    at_mean = float(jit_once(embedding_loss)(avatar, mean, pose, points))
     assert float(losses[0]) < 0.97 * at_mean
     assert float(jnp.abs(fitted[0] - mean).max()) > 1e-3
 

@@ -18,6 +18,8 @@ from autoavatar_jax.model.avatar import Avatar, rollout, shift_history
 from autoavatar_jax.model.frame import frame_geometry, frame_neighbours, posed_frame
 from autoavatar_jax.model.heights import signed_heights
 
+from helpers import jit_once
+
 SIZE = 16
 
 
@@ -114,7 +116,7 @@ def official16(state16, small_body):
     rng = np.random.default_rng(3)
     history = jnp.asarray(0.01 * rng.standard_normal((3, body.num_vertices)), jnp.float32)
     poses = jnp.asarray(0.3 * rng.standard_normal((5, 75)), jnp.float32)
-    uv = jax.jit(lambda params, h, p: AutoAvatar(config).apply(params, context, h, p, method=AutoAvatar.uv_features))
+    uv = jit_once(lambda params, h, p: AutoAvatar(config).apply(params, context, h, p, method=AutoAvatar.uv_features))
     first = uv(params, history, poses[:4])
     # The output bias moves the random network's zero level into the height range, so that
     # re-encoding its surfaces has crossings to find.
@@ -179,7 +181,7 @@ def test_the_feet_rule_applies_at_evaluation_only(official16, small_body):
     feet = np.asarray(original.feet_weights(body.lbs_weights)) > 0.5
     points = jnp.asarray(np.asarray(body.v_template)[feet][:200] + np.array([0.0, -0.06, 0.0]), jnp.float32)
 
-    @jax.jit
+    @jit_once
     def both(points):
         plain, evaluated = avatar.sdf(frame, points), avatar.sdf(frame, points, evaluation=True)
         indices = frame_neighbours(frame, points, avatar.config.neighbours)

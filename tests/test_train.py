@@ -29,7 +29,7 @@ from autoavatar_jax.train import (
     window_loss,
 )
 
-from helpers import perturbed
+from helpers import jit_once, perturbed
 
 
 def with_train(config: ExperimentConfig, **fields) -> ExperimentConfig:
@@ -394,7 +394,7 @@ def test_a_batch_steps_along_the_mean_gradient_of_distinct_windows(data):
     counts = PointCounts(*train.stage1_points, sigma=train.perturbation_sigma, margin=train.box_margin)
     windows = [sample_window(k, cache, counts) for k in jax.random.split(sample_key, 2)]
     assert np.abs(np.asarray(windows[0].surface_points) - np.asarray(windows[1].surface_points)).max() > 1e-3
-    gradient = jax.jit(jax.grad(lambda p, c, w: window_loss(p, c, w, config.model, train, 1)[0]))
+    gradient = jit_once(jax.grad(lambda p, c, w: window_loss(p, c, w, config.model, train, 1)[0]))
     first, second = ([np.asarray(g) for g in jax.tree_util.tree_leaves(gradient(params, context, w))] for w in windows)
     scale = max(np.abs(g).max() for g in used)
     assert scale > 0.0
@@ -433,9 +433,9 @@ def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, 
     config, params, _, windows = rollout_setup
     window = windows[3]
     context, model = data.context, config.model
-    histories = jax.jit(lambda p: rollout_histories(Avatar(p, context, model), window, 3))(params)
+    histories = jit_once(lambda p: rollout_histories(Avatar(p, context, model), window, 3))(params)
 
-    @jax.jit
+    @jit_once
     def predicted_heights(params, heights, poses):
         net, avatar = AutoAvatar(model), Avatar(params, context, model)
         features = net.apply(params, context, heights, poses, method=AutoAvatar.features)
@@ -477,12 +477,12 @@ def test_differentiable_rollout_gradient_matches_finite_differences(data, rollou
     leaves = jax.tree_util.tree_leaves
     dot = jax.jit(lambda a, b: sum(jnp.vdot(x, y) for x, y in zip(leaves(a), leaves(b))))
 
-    @jax.jit
+    @jit_once
     def unit_direction(differentiable, detached):
         through = jax.tree_util.tree_map(jnp.subtract, differentiable, detached)
         return jax.tree_util.tree_map(lambda g: g / jnp.sqrt(dot(through, through)), through)
 
-    shifted = jax.jit(lambda step, params, direction: jax.tree_util.tree_map(lambda p, d: p + step * d, params,
+    shifted = jit_once(lambda step, params, direction: jax.tree_util.tree_map(lambda p, d: p + step * d, params,
                                                                              direction))
     _, differentiable_gradient = loss_and_gradient(params, config.train)
     _, detached_gradient = loss_and_gradient(params, detached_config)
@@ -546,7 +546,7 @@ def test_overfits_a_two_frame_window(tiny_cache, data):
     silenced = jax.tree_util.tree_map(lambda x: x, state.params)
     silenced["params"]["unet"]["out_conv"] = jax.tree_util.tree_map(jnp.zeros_like, out_conv)
     window = sample_window(jax.random.key(1), cache, PointCounts(256, 256, 64))
-    surface_of = jax.jit(lambda p: window_loss(p, context, window, config.model, config.train, 1)[1]["surface"])
+    surface_of = jit_once(lambda p: window_loss(p, context, window, config.model, config.train, 1)[1]["surface"])
     trained, without_features = float(surface_of(state.params)), float(surface_of(silenced))
     assert without_features > 3.0 * trained, (trained, without_features)
 

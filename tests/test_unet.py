@@ -22,6 +22,8 @@ from autoavatar_jax.model.unet import (
     upsample2x,
 )
 
+from helpers import jit_once
+
 # rbg keys: threefry's initialisation of the paper-width UNet compiles several times slower on
 # a CPU (docs/experiments.md).
 KEY = jax.random.key(0, impl="rbg")
@@ -34,7 +36,7 @@ def tiny():
     """(model, params, x): the narrow UNet 3 -> 4 initialised once at 32x32."""
     model = UNet(3, 4, **TINY)
     x = jax.random.normal(KEY, (1, 32, 32, 3))
-    params = jax.jit(model.init)(KEY, x)
+    params = jit_once(model.init)(KEY, x)
     return model, params, x
 
 
@@ -46,7 +48,7 @@ def tiny_grad(tiny):
     def loss(p, target):
         return jnp.mean((model.apply(p, x) - target) ** 2)
 
-    return jax.jit(loss), jax.jit(jax.grad(loss))
+    return jit_once(loss), jit_once(jax.grad(loss))
 
 
 def _perturbed(params, scale=0.3):
@@ -112,7 +114,7 @@ def test_untied_bias_shapes_follow_resolution():
 def test_intermediate_resolutions(tiny):
     model, params, x = tiny
     s = x.shape[1]
-    _, state = jax.jit(
+    _, state = jit_once(
         lambda p, x: model.apply(
             p, x, capture_intermediates=lambda mdl, _: isinstance(mdl, Block)
         )
@@ -144,8 +146,8 @@ def test_wrong_resolution_after_init_fails(tiny):
 def test_output_shape_and_zero_at_init(s, widths):
     model = UNet(6, 64, **widths)  # paper (or narrow) widths, few input channels, small map
     x = jax.random.normal(KEY, (2, s, s, 6))
-    params = jax.jit(model.init)(KEY, x)
-    y = jax.jit(model.apply)(params, x)
+    params = jit_once(model.init)(KEY, x)
+    y = jit_once(model.apply)(params, x)
     assert y.shape == (2, s, s, 64)
     assert np.all(np.asarray(y) == 0.0)
 
@@ -154,7 +156,7 @@ def test_unbatched_input(tiny):
     model, params, xb = tiny
     params = _perturbed(params)  # a non-zero output makes the comparison meaningful
     x = xb[0]
-    apply = jax.jit(model.apply)
+    apply = jit_once(model.apply)
     y = apply(params, x)
     yb = apply(params, x[None])
     assert np.any(np.asarray(y) != 0)
@@ -192,13 +194,13 @@ def test_one_adam_step_makes_output_nonzero_and_bounded(tiny, tiny_grad):
     state = opt.init(params)
     assert float(loss(params, target)) == pytest.approx(0.25)  # tanh(0) = 0 vs 0.5
 
-    @jax.jit
+    @jit_once
     def adam_step(params, grads, state):
         updates, state = opt.update(grads, state, params)
         return optax.apply_updates(params, updates), state
 
     params, state = adam_step(params, grad(params, target), state)
-    y = np.asarray(jax.jit(model.apply)(params, x))
+    y = np.asarray(jit_once(model.apply)(params, x))
     assert np.any(y != 0.0)
     assert np.all(np.abs(y) < 1.0)
     assert float(loss(params, target)) < 0.25
@@ -353,7 +355,7 @@ def test_unet_values_match_an_independent_forward(tiny):
                                  * (0.1 if leaf.ndim < 4 else 0.5 / np.sqrt(np.prod(leaf.shape[:-1]))), jnp.float32),
         params,
     )
-    y = np.asarray(jax.jit(model.apply)(random, x))[0]
+    y = np.asarray(jit_once(model.apply)(random, x))[0]
     as_numpy = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), random)["params"]
     expected = _numpy_unet(as_numpy, np.asarray(x[0], np.float64))
     assert np.std(expected) > 0.05 and np.median(np.abs(expected)) < 0.8  # neither flat nor saturated
@@ -383,7 +385,7 @@ def test_cpu_workarounds_on_and_off_agree():
         output = model.apply(p, x)
         return jnp.mean((output - target) ** 2), output
 
-    results = {on: jax.jit(jax.grad(functools.partial(loss, model), has_aux=True))(params)
+    results = {on: jit_once(jax.grad(functools.partial(loss, model), has_aux=True))(params)
                for on, model in models.items()}
     (gradient_on, output_on), (gradient_off, output_off) = results[True], results[False]
     assert np.std(output_off) > 0.05
