@@ -18,6 +18,8 @@ import trimesh
 from autoavatar_jax.body.io import bake_betas, load_body_model, save_body_model
 from autoavatar_jax.body.model import SMPL_PARENTS, lbs
 
+from helpers import jit_once
+
 NUM_JOINTS = len(SMPL_PARENTS)
 NUM_VERTICES = 40
 NUM_BETAS = 10
@@ -263,7 +265,7 @@ def test_bake_betas_gives_the_shaped_body(tmp_path):
     np.testing.assert_allclose(baked.v_template, expected_template, atol=1e-6)
     np.testing.assert_array_equal(baked.shapedirs, model.shapedirs)
     poses = rng.normal(scale=0.5, size=(2, 75)).astype(np.float32)
-    lbs_jit = jax.jit(lbs)
+    lbs_jit = jit_once(lbs)
     for a, b in zip(lbs_jit(baked, poses, None), lbs_jit(model, poses, betas)):
         np.testing.assert_allclose(a, b, atol=1e-6)
     with pytest.raises(ValueError, match=r"\(B',\)"):

@@ -10,6 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from autoavatar_jax.body.model import SMPL_PARENTS, lbs, make_body_model, vertex_normals
 
+from helpers import jit_once
+
 NUM_JOINTS = len(SMPL_PARENTS)
 NUM_BETAS = 10
 POSE_DIM = 3 + 3 * NUM_JOINTS
@@ -117,7 +119,7 @@ def model(arrays):
 
 @pytest.fixture(scope="module")
 def lbs_jit():
-    return jax.jit(lbs)
+    return jit_once(lbs)
 
 
 def test_zero_pose_is_the_shaped_template(arrays, model, lbs_jit):
@@ -192,7 +194,7 @@ def probe(model):
         result = lbs(model, poses, betas)
         return jnp.sum(result.vertices * weights_v) + jnp.sum(result.joints * weights_j)
 
-    return weights_v, weights_j, jax.jit(jax.grad(scalar, argnums=(0, 1)))
+    return weights_v, weights_j, jit_once(jax.grad(scalar, argnums=(0, 1)))
 
 
 def test_check_grads_in_poses_and_betas(model):

@@ -14,6 +14,8 @@ from autoavatar_jax.model.heights import (
     signed_heights,
 )
 
+from helpers import jit_once
+
 H_MIN, H_MAX = -0.02, 0.08
 R = 0.3
 CENTER = np.array([0.1, -0.2, 0.05])
@@ -37,8 +39,8 @@ def _sphere_points(radius, n=200, seed=0):
     return jnp.asarray(CENTER + radius * d, jnp.float32), jnp.asarray(d, jnp.float32)
 
 
-bracket_first_crossing_jit = jax.jit(bracket_first_crossing, static_argnums=0)
-_heights_jit = jax.jit(
+bracket_first_crossing_jit = jit_once(bracket_first_crossing, static_argnums=0)
+_heights_jit = jit_once(
     signed_heights,
     static_argnums=0,
     static_argnames=("h_min", "h_max", "num_samples", "max_steps", "rtol", "atol", "return_mask"),
@@ -110,7 +112,7 @@ def test_warm_bracket_equals_the_full_bracket_and_falls_back_where_the_guess_mis
     v, n, guess, truth = _warm_case()
     sdf = sphere_sdf(R)
     full = bracket_first_crossing_jit(sdf, v, n)
-    warm = jax.jit(lambda v, n, g: bracket_near_guess(sdf, v, n, g, 0.005, H_MIN, H_MAX, chunk=chunk))(v, n, guess)
+    warm = jit_once(lambda v, n, g: bracket_near_guess(sdf, v, n, g, 0.005, H_MIN, H_MAX, chunk=chunk))(v, n, guess)
     found, lower, upper = (np.asarray(x) for x in warm[:3])
     np.testing.assert_array_equal(found, np.asarray(full[0]))
     assert found[:200].all() and not found[200:].any()
@@ -120,7 +122,7 @@ def test_warm_bracket_equals_the_full_bracket_and_falls_back_where_the_guess_mis
     np.testing.assert_allclose(lower[:120], np.maximum(g - 0.005, H_MIN), atol=1e-7)
     np.testing.assert_allclose(upper[:120], np.minimum(g + 0.005, H_MAX), atol=1e-7)
     np.testing.assert_array_equal(lower[120:200], np.asarray(full[1])[120:200])
-    h = jax.jit(lambda v, n, g: signed_heights(sdf, v, n, guess=g, guess_half_width=0.005))(v, n, guess)
+    h = jit_once(lambda v, n, g: signed_heights(sdf, v, n, guess=g, guess_half_width=0.005))(v, n, guess)
     np.testing.assert_allclose(np.asarray(h), truth, atol=1e-6)
 
 
@@ -136,7 +138,7 @@ def test_warm_bracket_follows_a_surface_that_moved_further_than_its_half_width()
     n = jnp.tile(jnp.array([[1.0, 0.0, 0.0]]), (len(moved), 1))
     guess = jnp.full(len(moved), guess_height, jnp.float32)
 
-    @jax.jit
+    @jit_once
     def warm(planes):
         def sdf(p):
             return p[:, 0] - planes[jnp.round(p[:, 1]).astype(jnp.int32)]
@@ -156,7 +158,7 @@ def test_warm_bracket_evaluates_two_points_a_line_and_the_full_bracket_only_wher
         jax.debug.callback(lambda q: evaluated.append(len(q)), p)
         return jnp.linalg.norm(p - jnp.asarray(CENTER), axis=-1) - R
 
-    run = jax.jit(lambda v, n, g: bracket_near_guess(sdf, v, n, g, 0.005, H_MIN, H_MAX, chunk=40))
+    run = jit_once(lambda v, n, g: bracket_near_guess(sdf, v, n, g, 0.005, H_MIN, H_MAX, chunk=40))
     jax.block_until_ready(run(v[:120], n[:120], guess[:120]))
     assert evaluated == [240]
     evaluated.clear()
@@ -219,9 +221,9 @@ def test_sine_field_along_line():
 
 def test_grad_radial_sphere():
     v, n = _sphere_points(R - 0.01, n=100)
-    dR = jax.jit(jax.grad(lambda rad: signed_heights(sphere_sdf(rad), v, n).sum()))(jnp.float32(R))
+    dR = jit_once(jax.grad(lambda rad: signed_heights(sphere_sdf(rad), v, n).sum()))(jnp.float32(R))
     np.testing.assert_allclose(float(dR), 100.0, rtol=1e-4)
-    dv = jax.jit(jax.grad(lambda vv: signed_heights(sphere_sdf(R), vv, n).sum()))(v)
+    dv = jit_once(jax.grad(lambda vv: signed_heights(sphere_sdf(R), vv, n).sum()))(v)
     np.testing.assert_allclose(np.asarray(dv), -np.asarray(n), atol=1e-4)
 
 
@@ -237,11 +239,11 @@ def _oblique_setup(dtype):
 def test_grad_oblique_normal_analytic():
     v, n = _oblique_setup(jnp.float32)
     h_fn = lambda rad: signed_heights(sphere_sdf(rad), v, n)
-    h = jax.jit(h_fn)(jnp.float32(R))
+    h = jit_once(h_fn)(jnp.float32(R))
     q = np.asarray(v) + np.asarray(h)[:, None] * np.asarray(n) - CENTER
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), R, atol=1e-6)
     expected = R / (q * np.asarray(n)).sum(-1)
-    dR = jax.jit(jax.jacrev(h_fn))(jnp.float32(R))
+    dR = jit_once(jax.jacrev(h_fn))(jnp.float32(R))
     np.testing.assert_allclose(np.asarray(dR), expected, rtol=1e-4)
 
 
@@ -299,12 +301,12 @@ def test_zero_grad_without_crossing():
     def loss(rad, vv, nn):
         return jnp.where(mask, signed_heights(sphere_sdf(rad), vv, nn), 0.0).sum()
 
-    g_rad, g_v, g_n = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(jnp.float32(R), v, n)
+    g_rad, g_v, g_n = jit_once(jax.grad(loss, argnums=(0, 1, 2)))(jnp.float32(R), v, n)
     for g in (g_rad, g_v, g_n):
         assert np.all(np.isfinite(np.asarray(g)))
         np.testing.assert_array_equal(np.asarray(g), 0.0)
     # ... and the full loss: finite, gradient only from the vertices with a crossing.
-    g_full = jax.jit(jax.grad(lambda vv: signed_heights(sphere_sdf(R), vv, n).sum()))(v)
+    g_full = jit_once(jax.grad(lambda vv: signed_heights(sphere_sdf(R), vv, n).sum()))(v)
     assert np.all(np.isfinite(np.asarray(g_full)))
     np.testing.assert_array_equal(np.asarray(g_full[20:]), 0.0)
 
@@ -323,7 +325,7 @@ def test_vmap_over_frames_matches_per_frame():
     def one(rad, vv):
         return signed_heights(sphere_sdf(rad), vv, n)
 
-    batched = jax.jit(jax.vmap(one))(radii, frames_v)
+    batched = jit_once(jax.vmap(one))(radii, frames_v)
     for k in range(3):
         per_frame = one(radii[k], frames_v[k])
         np.testing.assert_allclose(np.asarray(batched[k]), np.asarray(per_frame), atol=1e-7)
@@ -343,7 +345,7 @@ def test_sdf_calls_do_not_scale_with_n():
             return jnp.linalg.norm(p - jnp.asarray(CENTER), axis=-1) - R
 
         v, n = _sphere_points(R - 0.01, n=size)
-        jax.jit(lambda vv, nn: signed_heights(sdf, vv, nn))(v, n).block_until_ready()
+        jit_once(lambda vv, nn: signed_heights(sdf, vv, nn))(v, n).block_until_ready()
         counts[size] = calls
     assert len(counts[8]) == len(counts[2048]) <= 4
     # The bracketing call is one batched evaluation of all N * num_samples points.

@@ -14,6 +14,8 @@ from autoavatar_jax.body.observers import farthest_point_observers
 from autoavatar_jax.model import neighbours as N
 from autoavatar_jax.model.neighbours import build_cell_list, cell_candidates, knn, knn_blocked, region_boundary
 
+from helpers import jit_once
+
 # Enough queries for the cell list (N.CELL_LIST_MIN_QUERIES) and several fallback chunks;
 # the clouds' tests share it, so that their programs compile once.
 QUERIES = 1500
@@ -61,7 +63,7 @@ def cell_search(k: int):
         cells = build_cell_list(observers, k)
         return *cell_candidates(cells, queries, k), cells.cell_size
 
-    return jax.jit(search)
+    return jit_once(search)
 
 
 @pytest.fixture(scope="module")
@@ -145,8 +147,8 @@ def test_region_boundary_is_the_nearest_cell_beyond_the_27():
     # (an observer in it could be missed), and from inside the grid the nearest one lies at it.
     observers = cloud(600, 600)
     queries = np.concatenate([cloud(19, 1000, spread=1.25), cloud(20, 200, spread=3.0)])
-    cells = jax.jit(functools.partial(build_cell_list, k=8))(observers)
-    boundary = np.asarray(jax.jit(region_boundary)(cells, queries), np.float64)
+    cells = jit_once(functools.partial(build_cell_list, k=8))(observers)
+    boundary = np.asarray(jit_once(region_boundary)(cells, queries), np.float64)
     origin, edge, shape = np.asarray(cells.origin, np.float64), float(cells.cell_size), np.asarray(cells.shape)
     assert (shape >= 5).all()
     cell = np.clip(np.floor((queries - origin) / edge), -2, shape + 1)
@@ -199,7 +201,7 @@ def test_jit_and_vmap_with_one_query_a_lane():
     assert [equation.invars[0].aval.shape for equation in jaxpr.eqns
             if equation.primitive.name == "custom_vmap_call"] == [(QUERIES, 3)]
     assert_nearest(one_a_lane(queries), queries, observers)
-    nested = jax.jit(jax.vmap(one_a_lane))(queries.reshape(3, QUERIES // 3, 3))
+    nested = jit_once(jax.vmap(one_a_lane))(queries.reshape(3, QUERIES // 3, 3))
     assert_nearest(nested.reshape(QUERIES, 8), queries, observers)
     # Observers of each lane's own: each lane searches its own.
     mirrored = jnp.stack([observers, -observers])

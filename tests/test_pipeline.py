@@ -27,6 +27,8 @@ from autoavatar_jax.data.pipeline import (
     source_frame,
 )
 
+from helpers import jit_once
+
 N, P = 50, 64
 SEQUENCES = {"seq_a": (1, 10), "seq_b": (2, 12), "seq_c": (3, 4)}  # name: (id, frames)
 SPLIT = {
@@ -308,7 +310,7 @@ def test_traces_once(cache):
         traces += 1
         return sample_window(key, cache, COUNTS).uniform_points.sum()
 
-    step = jax.jit(step)
+    step = jit_once(step)
     before = sample_window._cache_size()
     for i in range(5):
         step(jax.random.key(100 + i), cache)

@@ -6,6 +6,8 @@ from jax.test_util import check_grads
 
 from autoavatar_jax.body import uv
 
+from helpers import jit_once
+
 
 def grid_plane(n=21):
     xs, ys = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
@@ -94,7 +96,7 @@ def test_batched_and_differentiable():
     back = uv.from_uv(raster, batched)
     assert back.shape == f.shape
     check_grads(lambda x: uv.from_uv(raster, uv.to_uv(raster, x)), (f[0, 0],), order=1, modes=["rev"])
-    jitted = jax.jit(uv.to_uv)(raster, f)
+    jitted = jit_once(uv.to_uv)(raster, f)
     np.testing.assert_allclose(jitted, batched, atol=1e-6)
 
 
