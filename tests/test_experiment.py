@@ -11,6 +11,7 @@ import trimesh
 from autoavatar_jax import files
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.runs import load_run
+from autoavatar_jax.sharding import data_mesh
 from experiments import dfaust, report
 
 from helpers import count_writes, jit_once
@@ -457,8 +458,12 @@ def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, 
 
     monkeypatch.setattr(dfaust, "train", refuse)
     monkeypatch.setattr(dfaust, "prepare_cache", refuse)
-    changed = [*experiment_args, "--set", "evaluation.cube_size=0.03"]
+    # Every evaluation runs on the devices the command line names.
+    meshes_asked = []
+    monkeypatch.setattr(dfaust, "data_mesh", lambda devices: meshes_asked.append(devices) or data_mesh(devices))
+    changed = [*experiment_args, "--set", "evaluation.cube_size=0.03", "--devices", "1"]
     assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *changed, "--force"]) == 0
+    assert meshes_asked == [1, 1, 1, 1]
     printed = capsys.readouterr().out
     assert "removed eval/body, eval/hold, eval/ours, eval/pose" in printed
     assert printed.count("finished before") == 2 and "done before" not in printed
@@ -472,6 +477,26 @@ def test_force_on_the_command_line_rescores_without_retraining(tiny_experiment, 
             old_scores, new_scores = before[split][method], after[split][method]
             assert new_scores["scan_to_pred_mm"] == pytest.approx(old_scores["scan_to_pred_mm"], rel=1e-5)
             assert new_scores["volume_change_mse"]["2"] != old_scores["volume_change_mse"]["2"], (split, method)
+
+
+def test_the_devices_reach_the_training(tiny_experiment, tiny_subject, experiment_args, tmp_path, monkeypatch):
+    """--devices is handed to the training of a method that is not trained yet."""
+    import shutil
+
+    out = tmp_path / "copy"
+    untrained_pose = lambda directory, names: ["pose"] if directory.endswith("train") else []  # noqa: E731
+    shutil.copytree(tiny_experiment, out, ignore=untrained_pose)
+
+    class Trained(Exception):
+        pass
+
+    def record(*args, **kwargs):
+        raise Trained(args[2].model.method, kwargs["devices"])
+
+    monkeypatch.setattr(dfaust, "train", record)
+    with pytest.raises(Trained) as trained:
+        dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args, "--devices", "1"])
+    assert trained.value.args == ("pose", 1)
 
 
 def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):

@@ -11,11 +11,13 @@ import textwrap
 import pytest
 
 from autoavatar_jax.configs import get_config
+from autoavatar_jax.runs import RunDir, load_run
 from autoavatar_jax.sharding import check_batch, data_mesh
 
 SCRIPT = textwrap.dedent("""
-    import dataclasses, json, sys
+    import dataclasses, json, socket, sys
     import jax, jax.numpy as jnp, numpy as np
+    from autoavatar_jax import train as train_command
     from autoavatar_jax.configs import get_config
     from autoavatar_jax.evaluate import rollout_inputs, rollouts, sharded_rollouts, start_frames
     from autoavatar_jax.data.cache import Cache
@@ -24,9 +26,23 @@ SCRIPT = textwrap.dedent("""
     from autoavatar_jax.sharding import data_mesh, replicate
     from autoavatar_jax.train import load_training_data, train_step
 
-    config = get_config("quick", method="pose", uv_resolution=16, stage1_points=(64, 64, 32), batch=2)
+    # The training command first, as one process of a distributed run (before anything starts
+    # jax's backend) on one of the two devices: its step is the one-device step below.
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    sizes = ["model.uv_resolution=16", "train.stage1_points=64,64,32", "train.batch=2", "train.stage1_steps=1",
+             "train.stage2_steps=0"]
+    status = train_command.main(["--cache", sys.argv[1], "--out", sys.argv[2], "--preset", "quick", "--method", "pose",
+                                 *(a for size in sizes for a in ("--set", size)), "--devices", "1", "--distributed",
+                                 "--coordinator", f"127.0.0.1:{port}", "--num-processes", "1", "--process-id", "0",
+                                 "--quiet"])
+    out = {"command_status": status, "distributed": jax.distributed.is_initialized(),
+           "compiled": [train_command._jitted_update._cache_size()]}
+    config = get_config("quick", method="pose", uv_resolution=16, stage1_points=(64, 64, 32), batch=2,
+                        stage1_steps=1, stage2_steps=0)
     data = load_training_data(sys.argv[1], config)
-    out = {"devices": len(jax.devices())}
+    out["devices"] = len(jax.devices())
     # Random parameters and a fresh optimiser state: compiling the initialisation would cost
     # more than the steps under test.
     rng = np.random.default_rng(0)
@@ -41,6 +57,7 @@ SCRIPT = textwrap.dedent("""
         state, context, stages = replicate((initial, data.context, data.stages), mesh)
         state, metrics = train_step(config, 1, mesh)(state, stages[1], context)
         states[count] = jax.device_get(state.params)
+        out["compiled"].append(train_command._jitted_update._cache_size())
         out[f"loss_{count}"] = float(metrics["loss"])
         out[f"finite_{count}"] = bool(metrics["finite"])
         out[f"param_devices_{count}"] = sorted({tuple(sorted(d.id for d in leaf.sharding.device_set))
@@ -85,15 +102,16 @@ SCRIPT = textwrap.dedent("""
 
 
 @pytest.fixture(scope="module")
-def two_devices(tiny_cache):
+def two_devices(tiny_cache, tmp_path_factory):
     env = dict(os.environ)
     # LLVM at -O0 halves XLA's compile time here, and the steps are tiny.
     env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=2",
                                  "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"])
-    result = subprocess.run([sys.executable, "-c", SCRIPT, str(tiny_cache)], env=env, capture_output=True,
+    run = tmp_path_factory.mktemp("distributed") / "pose"
+    result = subprocess.run([sys.executable, "-c", SCRIPT, str(tiny_cache), str(run)], env=env, capture_output=True,
                             text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
-    return json.loads(result.stdout.strip().splitlines()[-1])
+    return {**json.loads(result.stdout.strip().splitlines()[-1]), "run": run}
 
 
 def test_a_sharded_step_equals_the_single_device_step(two_devices):
@@ -113,6 +131,18 @@ def test_a_sharded_step_equals_the_single_device_step(two_devices):
     # The updated state is replicated over both devices, ready for the next step.
     assert two_devices["param_devices_2"] == [[0, 1]]
     assert two_devices["param_devices_1"] == [[0]]
+
+
+def test_the_training_command_trains_on_the_devices_it_is_given(two_devices, tiny_cache):
+    """`python -m autoavatar_jax.train --distributed --devices 1` in a process that sees two
+    devices: it joins its one-process distributed run, trains on one device (the step it
+    compiled is the one-device step, which the two-device step is not) and writes the run."""
+    assert two_devices["command_status"] == 0 and two_devices["distributed"]
+    after_command, after_one, after_two = two_devices["compiled"]
+    assert (after_one, after_two) == (after_command, after_command + 1)
+    avatar, config = load_run(two_devices["run"], tiny_cache)
+    assert config.model.method == "pose" and config.train.batch == 2
+    assert RunDir(two_devices["run"]).metrics()[-1]["step"] == 1
 
 
 def test_an_odd_batch_is_refused_naming_the_devices(two_devices):

@@ -655,3 +655,17 @@ def test_a_resumed_run_keeps_its_configuration_unless_extended(tmp_path, tiny_ca
     (run / "config.json").write_text(text[: len(text) // 2])
     with pytest.raises(ValueError, match=rf"{run / 'config.json'} is not valid JSON"):
         load_run(run)
+
+
+def test_a_run_is_resumed_and_loaded_only_on_its_own_body(tmp_path, tiny_cache, data, whole_run):
+    """A run whose record names another body model than the cache's is neither resumed nor
+    loaded (to be scored or animated) on that cache."""
+    whole, _, _ = whole_run
+    run = tmp_path / "run"
+    shutil.copytree(whole, run)
+    record = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**record, "body_sha256": "0" * 64}))
+    with pytest.raises(ValueError, match="the run was trained on another body model"):
+        train(tiny_cache, run, TINY, resume=True, show_progress=False, data=data)
+    with pytest.raises(ValueError, match=f"trained on another body model than {Cache(tiny_cache).path}"):
+        load_run(run, tiny_cache)
