@@ -26,21 +26,36 @@ from autoavatar_jax.model.decoder import (
 from autoavatar_jax.model.losses import LossWeights, igr_loss, sdf_and_gradient
 from autoavatar_jax.model.neighbours import knn
 
-from helpers import perturbed
+from helpers import jit_once, perturbed
 
 
+@functools.partial(jit_once, static_argnums=1)
 def random_poses(key, shape):
     return 0.4 * jax.random.normal(key, shape + (75,))
 
 
+# The model's functions as one program a call: op by op, each operation would compile on its own.
+quaternions, pose_derivative, pose_features = (jit_once(f) for f in (F.quaternions, F.pose_derivative,
+                                                                      F.pose_features))
+derivative_features = jit_once(F.derivative_features, static_argnames="scale")
+decode_once, decode_projected_once = jit_once(decode), jit_once(decode_projected)
+
+
+@jit_once
+def neighbours(queries, observers, normals):
+    """The 20 nearest observers of each query and their distances and cosines (`decoder`)."""
+    idx = knn(queries, observers, 20)
+    return (idx, *neighbour_geometry(queries, observers, normals, idx))
+
+
 def test_quaternions_and_derivatives_match_scipy():
     poses = np.asarray(random_poses(jax.random.key(0), (2,)))
-    quats = np.asarray(F.quaternions(jnp.asarray(poses)))
+    quats = np.asarray(quaternions(jnp.asarray(poses)))
     assert quats.shape == (2, 24, 4)
     expected = Rotation.from_rotvec(poses[0, 3:].reshape(24, 3)).as_quat(scalar_first=True)
     expected *= np.sign(expected[:, :1])
     np.testing.assert_allclose(quats[0], expected, atol=1e-5)
-    relative, root = F.pose_derivative(jnp.asarray(poses[0]), jnp.asarray(poses[1]))
+    relative, root = pose_derivative(jnp.asarray(poses[0]), jnp.asarray(poses[1]))
     r0 = Rotation.from_rotvec(poses[0, 3:].reshape(24, 3))
     r1 = Rotation.from_rotvec(poses[1, 3:].reshape(24, 3))
     expected = (r1 * r0.inv()).as_quat(scalar_first=True)
@@ -57,9 +72,9 @@ def test_localised_features_follow_the_one_ring():
     w[2, 16], w[2, 18] = 0.5, 0.5
     association = joint_association(SMPL_PARENTS)
     poses = random_poses(jax.random.key(1), ())
-    feats = np.asarray(F.pose_features(poses, jnp.asarray(w), jnp.asarray(association)))
+    feats = np.asarray(pose_features(poses, jnp.asarray(w), jnp.asarray(association)))
     assert feats.shape == (3, 92)
-    quats = np.asarray(F.quaternions(poses))
+    quats = np.asarray(quaternions(poses))
     per_joint = feats.reshape(3, 23, 4)
     # The elbow vertex sees the elbow (joint 18) and its child, the wrist (joint 20).
     nonzero = set(np.nonzero(np.abs(per_joint[0]).sum(axis=1))[0] + 1)
@@ -71,7 +86,7 @@ def test_localised_features_follow_the_one_ring():
     np.testing.assert_allclose(per_joint[2, 17], quats[18], atol=1e-6)
     np.testing.assert_allclose(per_joint[2, 15], 0.5 * quats[16], atol=1e-6)  # shoulder: 0.5 itself
     np.testing.assert_allclose(per_joint[2, 17 + 2], 0.5 * quats[20], atol=1e-6)  # wrist via elbow
-    derivative = F.derivative_features(poses, poses * 0.9, jnp.asarray(w), jnp.asarray(association))
+    derivative = derivative_features(poses, poses * 0.9, jnp.asarray(w), jnp.asarray(association))
     assert derivative.shape == (3, 98)
     np.testing.assert_allclose(derivative[0, 92:], derivative[1, 92:])  # root part unlocalised
 
@@ -82,8 +97,8 @@ def test_the_derivative_scale_multiplies_what_moves_and_keeps_the_real_parts():
     association = jnp.asarray(joint_association(SMPL_PARENTS))
     previous = rng.normal(scale=0.3, size=(2, 75)).astype(np.float32)
     current = previous + rng.normal(scale=0.01, size=(2, 75)).astype(np.float32)
-    paper = np.asarray(F.derivative_features(previous, current, jnp.asarray(w), association))
-    scaled = np.asarray(F.derivative_features(previous, current, jnp.asarray(w), association, scale=60.0))
+    paper = np.asarray(derivative_features(previous, current, jnp.asarray(w), association))
+    scaled = np.asarray(derivative_features(previous, current, jnp.asarray(w), association, scale=60.0))
     influence = w @ np.asarray(association)
     real = np.arange(0, 92, 4)
     # The localised real parts are each joint's influence times a quaternion's w, near 1.
@@ -158,6 +173,7 @@ def test_decoder_is_rotation_invariant(cloud_decoder):
     params, sdf, observers, normals, _ = cloud_decoder
     queries = jax.random.normal(jax.random.key(5), (32, 3)) * 0.3
     rotation = jnp.asarray(Rotation.from_rotvec([0.4, 1.1, -0.3]).as_matrix(), jnp.float32)
+    sdf = jit_once(sdf)
     np.testing.assert_allclose(
         sdf(params, queries, observers, normals),
         sdf(params, queries @ rotation.T, observers @ rotation.T, normals @ rotation.T), atol=1e-5,
@@ -167,14 +183,14 @@ def test_decoder_is_rotation_invariant(cloud_decoder):
 def test_decoder_ignores_the_order_of_the_neighbours(cloud_decoder):
     params, _, observers, normals, features = cloud_decoder
     queries = jax.random.normal(jax.random.key(6), (16, 3)) * 0.3
-    idx = knn(queries, observers, 20)
-    d, c = neighbour_geometry(queries, observers, normals, idx)
-    order = jax.random.permutation(jax.random.key(7), 20)
-    values = decode(params, features[idx], d, c)
-    shuffled = decode(params, features[idx][:, order], d[:, order], c[:, order])
+    idx, d, c = neighbours(queries, observers, normals)
+    order = np.random.default_rng(7).permutation(20)
+    read = np.asarray(features)[np.asarray(idx)]
+    values = decode_once(params, read, d, c)
+    shuffled = decode_once(params, read[:, order], d[:, order], c[:, order])
     np.testing.assert_allclose(values, shuffled, rtol=1e-5, atol=1e-6)
     # ... while the features it reads do matter.
-    assert np.abs(np.asarray(decode(params, -features[idx], d, c) - values)).max() > 1e-3
+    assert np.abs(np.asarray(decode_once(params, -read, d, c) - values)).max() > 1e-3
 
 
 def test_decoder_gradients_match_finite_differences(cloud_decoder):
@@ -223,14 +239,14 @@ def test_decoder_equals_a_float64_numpy_forward(cloud_decoder):
     params, _, observers, normals, features = cloud_decoder
     params = perturbed(params, 11, 0.05)
     queries = jax.random.normal(jax.random.key(12), (48, 3)) * 0.3
-    idx = knn(queries, observers, 20)
-    d, c = neighbour_geometry(queries, observers, normals, idx)
-    reference = numpy_decoder(params, features[idx], d, c)
+    idx, d, c = neighbours(queries, observers, normals)
+    read = np.asarray(features)[np.asarray(idx)]
+    reference = numpy_decoder(params, read, d, c)
     assert np.std(reference) > 1e-2
-    np.testing.assert_allclose(decode(params, features[idx], d, c), reference, rtol=1e-4, atol=1e-5)
-    weights = decoder_weights(params)
-    projected = project_features(weights, features)[idx]
-    np.testing.assert_allclose(decode_projected(weights, projected, d, c), reference, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(decode_once(params, read, d, c), reference, rtol=1e-4, atol=1e-5)
+    projected = jit_once(lambda params: project_features(decoder_weights(params), features)[idx])(params)
+    np.testing.assert_allclose(decode_projected_once(decoder_weights(params), projected, d, c), reference,
+                               rtol=1e-4, atol=1e-5)
 
 
 def test_decoder_partials_match_central_differences_in_float64(cloud_decoder):
@@ -240,15 +256,18 @@ def test_decoder_partials_match_central_differences_in_float64(cloud_decoder):
     params, _, observers, normals, features = cloud_decoder
     params = perturbed(params, 13, 0.05)
     queries = jax.random.normal(jax.random.key(14), (16, 3)) * 0.3
-    idx = knn(queries, observers, 20)
-    d, c = (np.asarray(a, np.float64) for a in neighbour_geometry(queries, observers, normals, idx))
+    idx, *geometry = neighbours(queries, observers, normals)
+    d, c = (np.asarray(a, np.float64) for a in geometry)
     neighbour_features = np.asarray(features, np.float64)[np.asarray(idx)]
+
+    @jit_once
+    def with_partials(params, neighbour_features, d, c):
+        weights = decoder_weights(params)
+        return decode_projected_with_partials(weights, neighbour_features @ weights.features, d, c)
+
     with jax.enable_x64(True):
-        params64 = {name: jnp.asarray(value, jnp.float64) for name, value in params.items()}
-        weights = decoder_weights(params64)
-        projected = jnp.asarray(neighbour_features) @ weights.features
-        sdf, d_distance, d_cosine = decode_projected_with_partials(weights, projected, jnp.asarray(d), jnp.asarray(c))
-        sdf, d_distance, d_cosine = (np.asarray(a) for a in (sdf, d_distance, d_cosine))
+        params64 = {name: np.asarray(value, np.float64) for name, value in params.items()}
+        sdf, d_distance, d_cosine = (np.asarray(a) for a in with_partials(params64, neighbour_features, d, c))
     np.testing.assert_allclose(sdf, numpy_decoder(params, neighbour_features, d, c), rtol=1e-10, atol=1e-12)
     step = 1e-6
     for got, moved in ((d_distance, "distance"), (d_cosine, "cosine")):
@@ -268,11 +287,11 @@ def test_decoder_partials_match_central_differences_in_float64(cloud_decoder):
 def test_softplus_and_slope_equal_softplus_and_its_derivative():
     """Across the threshold (beta x = 20 at x = 0.2) and far below it."""
     x = jnp.concatenate([jnp.linspace(-1.0, 1.0, 201), jnp.array([0.0, 0.2, -0.2, 0.19999, 0.20001])])
-    value, slope = softplus_and_slope(x)
-    np.testing.assert_allclose(value, softplus(x), rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(slope, jax.vmap(jax.grad(softplus))(x), rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(jax.vmap(jax.grad(lambda x: softplus_and_slope(x)[1]))(x),
-                               jax.vmap(jax.grad(jax.grad(softplus)))(x), rtol=1e-4, atol=1e-3)
+    value, slope = jit_once(softplus_and_slope)(x)
+    np.testing.assert_allclose(value, jit_once(softplus)(x), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(slope, jit_once(jax.vmap(jax.grad(softplus)))(x), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(jit_once(jax.vmap(jax.grad(lambda x: softplus_and_slope(x)[1])))(x),
+                               jit_once(jax.vmap(jax.grad(jax.grad(softplus))))(x), rtol=1e-4, atol=1e-3)
 
 
 def test_fourier_encoding_values():
@@ -300,9 +319,9 @@ def test_softplus_derivatives_are_the_logistic_and_its_slope():
     threshold's kink at x = 0.2)."""
     x = np.concatenate([np.linspace(-0.1, 0.19, 40), np.linspace(0.21, 0.5, 10)])
     s = 1.0 / (1.0 + np.exp(-100.0 * x))
-    first = jax.vmap(jax.grad(softplus))(jnp.asarray(x, jnp.float32))
+    first = jit_once(jax.vmap(jax.grad(softplus)))(jnp.asarray(x, jnp.float32))
     np.testing.assert_allclose(first, np.where(100 * x > 20, 1.0, s), atol=1e-6)
-    second = jax.vmap(jax.grad(jax.grad(softplus)))(jnp.asarray(x, jnp.float32))
+    second = jit_once(jax.vmap(jax.grad(jax.grad(softplus))))(jnp.asarray(x, jnp.float32))
     np.testing.assert_allclose(second, np.where(100 * x > 20, 0.0, 100.0 * s * (1.0 - s)), rtol=1e-4, atol=1e-4)
     with jax.enable_x64(True):
         check_grads(softplus, (jnp.asarray(x, jnp.float64),), order=2, modes=["fwd", "rev"], eps=1e-6)
@@ -316,14 +335,16 @@ def test_igr_loss_terms_against_numpy():
     def field(points):
         return (jnp.sum(points**2, axis=-1) - radius**2) / (2.0 * radius)
 
-    directions = jax.random.normal(jax.random.key(0), (200, 3))
-    directions /= jnp.linalg.norm(directions, axis=1, keepdims=True)
-    surface = (radius + 0.02 * jax.random.normal(jax.random.key(3), (200, 1))) * directions
-    normals = directions + 0.2 * jax.random.normal(jax.random.key(4), (200, 3))
-    near = surface + 0.05 * jax.random.normal(jax.random.key(1), (200, 3))
-    box = jax.random.uniform(jax.random.key(2), (100, 3), minval=-0.5, maxval=0.5)
+    rng = np.random.default_rng(0)
+    directions = rng.standard_normal((200, 3)).astype(np.float32)
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    surface = (radius + 0.02 * rng.standard_normal((200, 1)).astype(np.float32)) * directions
+    normals = directions + 0.2 * rng.standard_normal((200, 3)).astype(np.float32)
+    near = surface + 0.05 * rng.standard_normal((200, 3)).astype(np.float32)
+    box = rng.uniform(-0.5, 0.5, (100, 3)).astype(np.float32)
     weights = LossWeights(surface=3.0, normal=0.5, eikonal=0.25, off_surface=2.0, gamma=20.0)
-    total, terms = igr_loss(functools.partial(sdf_and_gradient, field), surface, normals, near, box, weights)
+    total, terms = jit_once(lambda *points: igr_loss(functools.partial(sdf_and_gradient, field), *points, weights))(
+        surface, normals, near, box)
 
     s, n, p, u = (np.asarray(a, np.float64) for a in (surface, normals, near, box))
     value = lambda x: (np.sum(x**2, axis=-1) - radius**2) / (2 * radius)  # noqa: E731
@@ -340,7 +361,7 @@ def test_igr_loss_terms_against_numpy():
     weighted = (3.0 * expected["surface"] + 0.5 * expected["normal"] + 0.25 * expected["eikonal"]
                 + 2.0 * expected["off_surface"])
     np.testing.assert_allclose(total, weighted, rtol=1e-5)
-    values, gradient_of_double = sdf_and_gradient(lambda x: 2.0 * field(x), surface)
+    values, gradient_of_double = jit_once(lambda x: sdf_and_gradient(lambda y: 2.0 * field(y), x))(surface)
     np.testing.assert_allclose(values, 2.0 * value(s), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(gradient_of_double, 2.0 * gradient(s), rtol=1e-5, atol=1e-6)
 
