@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -9,11 +10,13 @@ from autoavatar_jax.body.synthetic import (
     BUILT_IN_SIZES,
     built_in_body_path,
     everyday_poses,
-    flipped_faces,
     synthetic_body,
     synthetic_body_report,
 )
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, motion
+
+# One program a call: op by op, each operation of the posing would compile on its own.
+flipped_faces = jax.jit(synthetic.flipped_faces)
 
 J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
 
