@@ -15,10 +15,11 @@ jit_once = functools.partial(jax.jit, compiler_options={"xla_backend_optimizatio
 
 def perturbed(params, seed: int, scale: float):
     """params with every leaf moved by scale * N(0, 1) noise, so zero-initialised layers pass
-    their inputs on. The noise is drawn with numpy: one JAX draw per leaf shape would compile
-    a random kernel each."""
+    their inputs on. Drawn and added in numpy: a JAX draw or addition per leaf shape would
+    compile a program each."""
     rng = np.random.default_rng(seed)
-    return jax.tree_util.tree_map(lambda x: x + (scale * rng.standard_normal(x.shape)).astype(x.dtype), params)
+    return jax.tree_util.tree_map(
+        lambda x: jax.device_put(np.asarray(x) + (scale * rng.standard_normal(x.shape)).astype(x.dtype)), params)
 
 
 def count_writes(monkeypatch, module) -> list:
