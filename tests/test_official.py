@@ -120,14 +120,17 @@ def official16(state16, small_body):
     first = uv(params, history, poses[:4])
     # The output bias moves the random network's zero level into the height range, so that
     # re-encoding its surfaces has crossings to find.
-    frame = posed_frame(context, poses[3], from_uv(context.raster, first))
-    middle = frame.vertices + 0.03 * frame.normals
-    offset = float(jnp.median(Avatar(params, context, config).sdf(frame, middle)))
-    params["params"]["decoder"]["out_bias"] = params["params"]["decoder"]["out_bias"] - offset
+    @jit_once
+    def middle_sdf(params, first):
+        frame = posed_frame(context, poses[3], from_uv(context.raster, first))
+        return jnp.median(Avatar(params, context, config).sdf(frame, frame.vertices + 0.03 * frame.normals))
+
+    decoder = params["params"]["decoder"]
+    decoder["out_bias"] = jax.device_put(np.asarray(decoder["out_bias"]) - np.asarray(middle_sdf(params, first)))
     avatar = Avatar(params, context, config)
     result = jax.jit(lambda h, p: rollout(avatar, p, h, hold_extremities=True))(history, poses)
-    second = uv(params, shift_history(history, result.heights[0]), poses[1:])
-    frames = [jax.tree_util.tree_map(lambda x, r=r: x[r], result.frames) for r in range(2)]
+    second = uv(params, jit_once(shift_history)(history, result.heights[0]), poses[1:])
+    frames = [jax.tree_util.tree_map(lambda x, r=r: jax.device_put(np.asarray(x)[r]), result.frames) for r in range(2)]
     return avatar, history, poses, result, frames, np.stack([np.asarray(first), np.asarray(second)])
 
 
@@ -139,12 +142,18 @@ def test_the_imported_avatar_stacks_its_inputs_as_the_original_does(state16, off
     context = avatar.context
     nchw = lambda m: np.moveaxis(np.asarray(m, np.float64), -1, -3)  # noqa: E731
     weights, association = body.lbs_weights, context.association
-    pose_map = to_uv(context.raster, F.localize(original.quaternions(poses[3]), weights, association))
-    derivative_maps = to_uv(context.raster, F.derivative_features(poses[:3], poses[1:4], weights, association))
+
+    @jit_once
+    def input_maps(poses, history):
+        pose_map = to_uv(context.raster, F.localize(original.quaternions(poses[3]), weights, association))
+        derivative_maps = to_uv(context.raster, F.derivative_features(poses[:3], poses[1:4], weights, association))
+        return pose_map, derivative_maps, to_uv(context.raster, F.height_features(history))
+
+    pose_map, derivative_maps, height_map = input_maps(poses, history)
     stacked = [original_network.block(state16, "dynamics_net.local_pose_vel_conv_block", nchw(derivative_maps))
                .reshape(1, -1, SIZE, SIZE),
                original_network.block(state16, "dynamics_net.local_pose_conv_block", nchw(pose_map)[None]),
-               nchw(to_uv(context.raster, F.height_features(history)))[None]]
+               nchw(height_map)[None]]
     expected = original_network.unet(state16, np.concatenate(stacked, axis=1).astype(np.float32))[0]
     assert np.abs(expected).max() > 0.1
     np.testing.assert_allclose(np.moveaxis(maps[0], -1, 0), expected, atol=5e-5)
