@@ -87,7 +87,6 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     so the steps are frames 10 and 11), recomputed from the trained run: a rollout written out
     here, dense marching-cubes meshes and trimesh's closest points to the scans of those
     frames. A wrong pairing of step, start and scan frame would miss by a frame's motion."""
-    import jax.numpy as jnp
     from skimage.measure import marching_cubes
 
     from autoavatar_jax.body.model import pose_body
@@ -105,8 +104,11 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     arrays = cache.arrays("chicken_wings")
     poses, heights = np.asarray(arrays["poses"]), np.asarray(arrays["heights"])
 
+    # The model's functions as one program a call: op by op, each operation would compile alone.
+    frame_of = jit_once(posed_frame)
+
     def sdf_of(features, pose):
-        frame = posed_frame(context, pose, features)
+        frame = frame_of(context, pose, features)
         return lambda points: avatar.sdf(frame, points)
 
     features_of = jit_once(lambda params, history, window: net.apply(params, context, history, window,
@@ -118,11 +120,11 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     settings = config.evaluation
     first = encode(heights[7:10], poses[7:11])
     sdf1 = sdf_of(first, poses[10])
-    posed = posed_frame(context, poses[10], first)
+    posed = frame_of(context, poses[10], first)
     predicted = jit_once(lambda: encode_heights(sdf1, posed.vertices, posed.normals, model_config,
                                                heights[9], settings.warm_bracket))()
-    second = encode(jnp.concatenate([heights[8:10], predicted[None]]), poses[8:12])
-    second = freeze_extremities(second, first, context.extremity)
+    second = encode(np.concatenate([heights[8:10], np.asarray(predicted)[None]]), poses[8:12])
+    second = jit_once(freeze_extremities)(second, first, context.extremity)
     sdf1, sdf2 = jit_once(sdf1), jit_once(sdf_of(second, poses[11]))
 
     assert settings.mesh_resolution == 32
@@ -132,7 +134,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
         grid = grid_for_box(body.min(0), body.max(0), settings.mesh_resolution, settings.mesh_margin)
         axes = [grid.origin[i] + grid.voxel * np.arange(grid.shape[i]) for i in range(3)]
         points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        values = np.array(sdf(jnp.asarray(points, jnp.float32))).reshape(grid.shape)
+        values = np.array(sdf(points.astype(np.float32))).reshape(grid.shape)
         vertices, faces, _, _ = marching_cubes(values, 0.0, spacing=(grid.voxel,) * 3)
         mesh = trimesh.Trimesh(vertices + grid.origin, faces, process=False)
         by_hand, other_frame = (
@@ -152,7 +154,7 @@ def test_a_score_recomputed_by_hand(tiny_experiment):
     for frame, sdf in zip((10, 11), (sdf1, sdf2)):
         centers = registrations["chicken_wings"][frame]
         predicted.append(
-            inside_fractions(lambda p: np.asarray(sdf(jnp.asarray(p, jnp.float32))) < 0.0, centers, offsets)
+            inside_fractions(lambda p: np.asarray(sdf(np.asarray(p, np.float32))) < 0.0, centers, offsets)
         )
         scan_vertices, scan_faces = cache.scan("chicken_wings", frame)
         scanned.append(inside_fractions(lambda p: scan_inside(scan_vertices, scan_faces, p), centers, offsets))
