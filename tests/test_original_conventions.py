@@ -11,6 +11,8 @@ from autoavatar_jax.configs import get_config
 from autoavatar_jax.model import features as F
 from autoavatar_jax.model import original
 
+from helpers import jit_once
+
 
 def grid_sample(image, grid):
     """torch's F.grid_sample(bilinear, zeros, align_corners=False) of image (H,W,C) at grid
@@ -84,12 +86,12 @@ def test_the_original_quaternion_has_w_cos_half_angle_negative_past_pi():
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     angles = np.linspace(0.0, 2 * np.pi - 0.1, 24)
     poses = np.concatenate([np.zeros(3), (axes * angles[:, None]).ravel()])[None]
-    got = np.asarray(original.quaternions(jnp.asarray(poses, jnp.float32)))[0]
+    got = np.asarray(jit_once(original.quaternions)(poses.astype(np.float32)))[0]
     np.testing.assert_allclose(got[:, 0], np.cos(angles / 2), atol=1e-6)
     xyzw = Rotation.from_rotvec(axes * angles[:, None]).as_quat()
     same_rotation = np.minimum(np.abs(got - xyzw[:, [3, 0, 1, 2]]).max(1), np.abs(got + xyzw[:, [3, 0, 1, 2]]).max(1))
     assert same_rotation.max() < 1e-5
-    ours = np.asarray(F.quaternions(jnp.asarray(poses, jnp.float32)))[0]
+    ours = np.asarray(jit_once(F.quaternions)(poses.astype(np.float32)))[0]
     past_pi = angles > np.pi
     np.testing.assert_allclose(got[~past_pi], ours[~past_pi], atol=1e-5)
     np.testing.assert_allclose(got[past_pi], -ours[past_pi], atol=1e-5)
