@@ -273,7 +273,7 @@ def test_vertex_normals_of_a_sphere_converge_to_the_radial_direction():
     errors = []
     for subdivisions in (3, 4):
         sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
-        normals = vertex_normals(jnp.asarray(sphere.vertices, jnp.float32), sphere.faces)
+        normals = jit_once(vertex_normals)(sphere.vertices.astype(np.float32), sphere.faces)
         errors.append(np.abs(np.asarray(normals) - sphere.vertices / radius).max())
     # The discretisation error halves with each subdivision.
     assert errors[1] < 1e-2

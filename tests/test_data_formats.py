@@ -38,6 +38,8 @@ from autoavatar_jax.data.formats import (
     write_shape_npz,
 )
 
+from helpers import jit_once
+
 NUM_JOINTS = len(SMPL_PARENTS)
 TETRA_VERTICES = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
 TETRA_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
@@ -120,10 +122,11 @@ def test_converted_poses_pose_the_flipped_body():
     amass_poses, amass_trans = random_amass(rng, 4)
 
     y_up = amass_to_smpl_poses(amass_poses, amass_trans, root_joint)
-    vertices_y = np.asarray(lbs(model, y_up).vertices)
+    posed = jit_once(lambda poses: lbs(model, poses).vertices)
+    vertices_y = np.asarray(posed(np.asarray(y_up, np.float32)))
     # Independently: the plain SMPL layout of the z-up fit, then the flip applied to the world.
     z_up = np.concatenate([amass_trans, amass_poses[:, :72]], axis=1)
-    vertices_z = np.asarray(lbs(model, z_up).vertices)
+    vertices_z = np.asarray(posed(z_up.astype(np.float32)))
     flip = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
     assert vertices_y.shape == (4, 30, 3)
