@@ -171,17 +171,18 @@ def test_unbatched_input(tiny):
 
 
 def test_block_shapes():
-    x = jnp.ones((2, 16, 16, 4))
+    # Shapes only: traced abstractly, nothing is compiled.
+    x = jax.ShapeDtypeStruct((2, 16, 16, 4), jnp.float32)
     for kwargs, shape in [({}, (2, 16, 16, 6)), ({"down": True}, (2, 8, 8, 6)), ({"up": True}, (2, 32, 32, 6))]:
         blk = Block(4, 6, **kwargs)
-        p = blk.init(KEY, x)
-        assert blk.apply(p, x).shape == shape
+        p = jax.eval_shape(blk.init, KEY, x)
+        assert jax.eval_shape(blk.apply, p, x).shape == shape
     blk = Block(4, 6, down=True)
-    p = blk.init(KEY, x)["params"]
+    p = jax.eval_shape(blk.init, KEY, x)["params"]
     assert p["conv1"]["conv"]["kernel"].shape == (3, 3, 4, 4)  # in -> in
     assert p["conv2"]["conv"]["kernel"].shape == (3, 3, 4, 6)  # in -> out
     blk = Block(4, 6, up=True)
-    p = blk.init(KEY, x)["params"]
+    p = jax.eval_shape(blk.init, KEY, x)["params"]
     assert p["conv1"]["conv"]["kernel"].shape == (3, 3, 4, 6)  # in -> out
     assert p["conv2"]["conv"]["kernel"].shape == (3, 3, 6, 6)  # out -> out
 
