@@ -135,18 +135,24 @@ def test_a_root_rotation_moves_the_sdf_rigidly(context16, small_body):
     model, _ = small_body
     config = ModelConfig(method="pose", uv_resolution=16)
     n = model.num_vertices
-    features = jax.random.normal(jax.random.key(0), (n, 64))
-    decoder_params = init_decoder(jax.random.key(1), config.feature_channels, config.decoder_hidden)
+    # Drawn in numpy, posed as one program: op by op, each JAX operation would compile alone.
+    rng = np.random.default_rng(0)
+    features = jax.device_put(rng.standard_normal((n, 64)).astype(np.float32))
+    decoder_params = jit_once(init_decoder, static_argnums=(1, 2))(jax.random.key(1), config.feature_channels,
+                                                                   config.decoder_hidden)
     decoder = functools.partial(decode, decoder_params)
-    rest = jnp.zeros(75).at[9:].set(0.1 * jax.random.normal(jax.random.key(2), (66,)))
+    rest = np.zeros(75, np.float32)
+    rest[9:] = 0.1 * rng.standard_normal(66)
     rotation = Rotation.from_rotvec([0.5, -1.2, 0.3])
-    moved = rest.at[:3].set(jnp.array([0.2, -0.1, 0.4])).at[3:6].set(jnp.asarray(rotation.as_rotvec(), jnp.float32))
+    moved = rest.copy()
+    moved[:3], moved[3:6] = (0.2, -0.1, 0.4), rotation.as_rotvec()
     # The rigid motion, read off the posed vertices (any convention of lbs' root would do).
-    before, after = (np.asarray(lbs(model, p).vertices, np.float64) for p in (rest, moved))
+    posed = jit_once(lambda pose: lbs(model, pose).vertices)
+    before, after = (np.asarray(posed(p), np.float64) for p in (rest, moved))
     r = rotation.as_matrix()
     t = after.mean(0) - before.mean(0) @ r.T
     np.testing.assert_allclose(after, before @ r.T + t, atol=1e-5)
-    queries = before[:: n // 200][:200] + 0.02 * np.asarray(jax.random.normal(jax.random.key(3), (200, 3)))
+    queries = before[:: n // 200][:200] + 0.02 * rng.standard_normal((200, 3))
     sdf = jit_once(lambda pose, points: frame_sdf(decoder, posed_frame(context16, pose, features), points,
                                                  config.neighbours))
     expected = np.asarray(sdf(rest, jnp.asarray(queries, jnp.float32)))
