@@ -220,9 +220,9 @@ def test_gradients_pass_through_the_query_geometry():
 
     nearest, _ = brute_force(queries, observers, 8)
     expected = 2.0 * np.sum(np.asarray(queries)[:, None] - np.asarray(observers)[nearest], axis=1)
-    np.testing.assert_allclose(jax.grad(spread)(queries), expected, rtol=1e-5, atol=1e-5)
-    one_a_lane = jax.vmap(jax.grad(lambda point: spread(point[None])))(queries)
+    np.testing.assert_allclose(jit_once(jax.grad(spread))(queries), expected, rtol=1e-5, atol=1e-5)
+    one_a_lane = jit_once(jax.vmap(jax.grad(lambda point: spread(point[None]))))(queries)
     np.testing.assert_allclose(one_a_lane, expected, rtol=1e-5, atol=1e-5)
-    steps = jax.grad(lambda points: jax.lax.scan(lambda total, scale: (total + spread(scale * points), None), 0.0,
-                                                 jnp.array([1.0, 1.0]))[0])(queries)
+    steps = jit_once(jax.grad(lambda points: jax.lax.scan(lambda total, scale: (total + spread(scale * points), None),
+                                                          0.0, jnp.array([1.0, 1.0]))[0]))(queries)
     np.testing.assert_allclose(steps, 2 * expected, rtol=1e-5, atol=1e-4)
