@@ -172,12 +172,14 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_autodiff_of_the_sdf(context
     config = with_additions(config, prior_extremities=True)
     params = perturbed(params, 5, 3e-2)
     n = model.num_vertices
-    heights = 0.005 * jax.random.normal(jax.random.key(0), (config.history, n))
-    poses = 0.2 * jax.random.normal(jax.random.key(1), (config.pose_frames, 75))
+    # Drawn in numpy: a JAX draw of each shape would compile a program.
+    rng = np.random.default_rng(0)
+    heights = (0.005 * rng.standard_normal((config.history, n))).astype(np.float32)
+    poses = (0.2 * rng.standard_normal((config.pose_frames, 75))).astype(np.float32)
     frame = jit_once(Avatar.frame)(Avatar(params, context16, config), heights, poses)
-    on_body = model.v_template[:: n // 96][:96]
-    points = jnp.concatenate([on_body, on_body + 0.03 * jax.random.normal(jax.random.key(3), on_body.shape)])
-    normals = jax.random.normal(jax.random.key(4), (96, 3))
+    on_body = np.asarray(model.v_template)[:: n // 96][:96]
+    points = np.concatenate([on_body, on_body + 0.03 * rng.standard_normal(on_body.shape)]).astype(np.float32)
+    normals = rng.standard_normal((96, 3)).astype(np.float32)
 
     def reference(params, frame, points):
         return sdf_and_gradient(functools.partial(Avatar(params, context16, config).sdf, frame), points)
@@ -195,15 +197,16 @@ def test_avatar_sdf_gradient_and_loss_gradient_equal_autodiff_of_the_sdf(context
 
         return [(f(params, frame, points), loss_gradient(f)) for f in (reference, fast)]
 
-    ((expected_sdf, expected_gradient), expected), ((sdf, gradient), got) = both(params, frame, points, normals)
-    assert float(jnp.std(expected_sdf)) > 1e-3
+    outputs = jax.tree_util.tree_map(np.asarray, both(params, frame, points, normals))
+    ((expected_sdf, expected_gradient), expected), ((sdf, gradient), got) = outputs
+    assert float(np.std(expected_sdf)) > 1e-3
     np.testing.assert_allclose(sdf, expected_sdf, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(gradient, expected_gradient, atol=1e-4 * float(jnp.abs(expected_gradient).max()))
+    np.testing.assert_allclose(gradient, expected_gradient, atol=1e-4 * float(np.abs(expected_gradient).max()))
     for (path, e), g in zip(jax.tree_util.tree_leaves_with_path(expected), jax.tree_util.tree_leaves(got)):
-        np.testing.assert_allclose(g, e, atol=1e-4 * float(jnp.abs(e).max()) + 1e-6, err_msg=jax.tree_util.keystr(path))
+        np.testing.assert_allclose(g, e, atol=1e-4 * float(np.abs(e).max()) + 1e-6, err_msg=jax.tree_util.keystr(path))
     # Every decoder parameter is live, bar the pooling logit's bias: a softmax ignores a shift.
     decoder = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(got[0]["params"]["decoder"])}
-    assert all(float(jnp.abs(v).max()) > 1e-5 for k, v in decoder.items() if k != "['pool_bias']"), decoder.keys()
+    assert all(float(np.abs(v).max()) > 1e-5 for k, v in decoder.items() if k != "['pool_bias']"), decoder.keys()
 
 
 def test_prior_extremities_keep_head_hands_and_feet_at_the_prior(context16, small_body, prior_model):
