@@ -65,8 +65,10 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
     config, context, params = avatar.config, avatar.context, avatar.params
     n = context.body.num_vertices
     length, horizon = 12, 3
-    poses = 0.1 * jax.random.normal(jax.random.key(2), (length, 75))
-    heights = 0.005 + 0.002 * jax.random.normal(jax.random.key(3), (length, n))
+    # Drawn in numpy: a JAX draw of each shape would compile a program.
+    rng = np.random.default_rng(2)
+    poses = (0.1 * rng.standard_normal((length, 75))).astype(np.float32)
+    heights = (0.005 + 0.002 * rng.standard_normal((length, n))).astype(np.float32)
     starts = np.array([3, 6])
     inputs = rollout_inputs(poses, heights, starts, config, horizon)
     assert inputs.poses.shape == (2, 3 + horizon, 75) and inputs.history.shape == (2, 3, n)
@@ -79,7 +81,7 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
     # ground truth 3..5 first, then the predictions; the extremities held on the vertices, not
     # the observers.
     net = AutoAvatar(config)
-    queries = jnp.asarray(context.body.v_template[::40] + 0.01)
+    queries = jax.device_put(np.asarray(context.body.v_template)[::40] + np.float32(0.01))
 
     @jit_once
     def by_hand(history, window, first, frozen):
@@ -91,7 +93,7 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
 
     decoded = jit_once(lambda frame: avatar.sdf(frame, queries))
     history = heights[3:6]
-    first = jnp.zeros((n, result.frames.features.shape[-1]))
+    first = np.zeros((n, result.frames.features.shape[-1]), np.float32)
     for k in range(horizon):
         window = poses[6 + k - 3 : 6 + k + 1]
         features, expected, expected_sdf = by_hand(history, window, first, k > 0)
@@ -101,8 +103,8 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
         np.testing.assert_allclose(predicted[1, k], expected, atol=5e-5)
         # The kept frame is the step's surface: decoding it needs no encoder.
         np.testing.assert_allclose(decoded(frame_at(result, 1, k + 1)), expected_sdf, atol=1e-5)
-        history = jnp.concatenate([history[1:], predicted[1, k][None]], axis=0)
-    assert float(jnp.abs(predicted[1, 1] - predicted[1, 0]).max()) > 1e-4
+        history = np.concatenate([history[1:], np.asarray(predicted[1, k])[None]], axis=0)
+    assert float(np.abs(np.asarray(predicted[1, 1] - predicted[1, 0])).max()) > 1e-4
     # Re-encoding a kept frame gives back the rollout's heights of that step.
     np.testing.assert_allclose(jit_once(avatar.encode)(frame_at(result, 1, 2)), predicted[1, 1], atol=5e-5)
 
@@ -111,8 +113,9 @@ def test_starts_pad_to_a_few_sizes_that_share_one_compiled_rollout(live_avatar, 
     assert [start_bucket(n) for n in (1, 2, 3, 4, 5, 9, 16, 17, 40)] == [2, 2, 4, 4, 8, 16, 16, 16, 16]
     assert start_bucket(1, devices=2) == 2 and start_bucket(5, devices=3) == 9
     avatar, n = live_avatar, live_avatar.context.body.num_vertices
-    poses = 0.1 * jax.random.normal(jax.random.key(4), (10, 75))
-    heights = 0.005 + 0.002 * jax.random.normal(jax.random.key(5), (10, n))
+    rng = np.random.default_rng(4)
+    poses = (0.1 * rng.standard_normal((10, 75))).astype(np.float32)
+    heights = (0.005 + 0.002 * rng.standard_normal((10, n))).astype(np.float32)
     three, four = (rollout_inputs(poses, heights, np.arange(3, 3 + s), avatar.config, 1) for s in (3, 4))
     before = rollouts._cache_size()
     padded_three, padded_four = sharded_rollouts(avatar, three), sharded_rollouts(avatar, four)
