@@ -1,6 +1,7 @@
 """Data parallelism on two fake CPU devices (a subprocess: XLA reads the device count once, when
 it starts): the sharded training step and the sharded evaluation rollouts equal their
-single-device forms, and a batch the devices do not divide is refused."""
+single-device forms, a batch the devices do not divide is refused, and the training command
+joins a distributed run and trains on the devices it is given."""
 
 import json
 import os
@@ -140,7 +141,7 @@ def test_the_training_command_trains_on_the_devices_it_is_given(two_devices, tin
     assert two_devices["command_status"] == 0 and two_devices["distributed"]
     after_command, after_one, after_two = two_devices["compiled"]
     assert (after_one, after_two) == (after_command, after_command + 1)
-    avatar, config = load_run(two_devices["run"], tiny_cache)
+    _, config = load_run(two_devices["run"], tiny_cache)
     assert config.model.method == "pose" and config.train.batch == 2
     assert RunDir(two_devices["run"]).metrics()[-1]["step"] == 1
 
