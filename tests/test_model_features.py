@@ -38,7 +38,7 @@ def random_poses(key, shape):
 quaternions, pose_derivative, pose_features = (jit_once(f) for f in (F.quaternions, F.pose_derivative,
                                                                       F.pose_features))
 derivative_features = jit_once(F.derivative_features, static_argnames="scale")
-decode_once, decode_projected_once = jit_once(decode), jit_once(decode_projected)
+decode_once = jit_once(decode)
 
 
 @jit_once
@@ -244,9 +244,13 @@ def test_decoder_equals_a_float64_numpy_forward(cloud_decoder):
     reference = numpy_decoder(params, read, d, c)
     assert np.std(reference) > 1e-2
     np.testing.assert_allclose(decode_once(params, read, d, c), reference, rtol=1e-4, atol=1e-5)
-    projected = jit_once(lambda params: project_features(decoder_weights(params), features)[idx])(params)
-    np.testing.assert_allclose(decode_projected_once(decoder_weights(params), projected, d, c), reference,
-                               rtol=1e-4, atol=1e-5)
+
+    @jit_once
+    def projected_decode(params, d, c):
+        weights = decoder_weights(params)
+        return decode_projected(weights, project_features(weights, features)[idx], d, c)
+
+    np.testing.assert_allclose(projected_decode(params, d, c), reference, rtol=1e-4, atol=1e-5)
 
 
 def test_decoder_partials_match_central_differences_in_float64(cloud_decoder):
