@@ -184,6 +184,10 @@ class EvaluationConfig:
         return tuple(sorted({t for s in self.volume_steps for t in (s - 1, s)}))
 
 
+# The evaluation's fields that only the latent methods' test-time fitting reads: changing them
+# leaves every other method's scores current.
+LATENT_FITTING_FIELDS = ("embedding_steps", "embedding_learning_rate", "embedding_points")
+
 # The settings of the `paper` preset that differ from the original implementation's, each with
 # why; everything else in `paper` is the original's (docs/architecture.md, "What the paper leaves
 # out"). Speed approximations, measured in docs/experiments.md.

@@ -26,6 +26,7 @@ naming the fields, and --force remakes exactly those artefacts. OUT holds:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
 import sys
 import time
@@ -38,7 +39,9 @@ from tqdm import tqdm
 from autoavatar_jax import files
 from autoavatar_jax.body.model import pose_body
 from autoavatar_jax.configs import (
+    LATENT_FITTING_FIELDS,
     TRAINED_SECTIONS,
+    EvaluationConfig,
     ExperimentConfig,
     add_config_arguments,
     config_from_arguments,
@@ -62,6 +65,7 @@ from autoavatar_jax.evaluate import (
 from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.metrics import cube_offsets
 from autoavatar_jax.model.autoavatar import METHODS
+from autoavatar_jax.model.latent import LATENT_METHODS
 from autoavatar_jax.runs import RunDir, load_run, untrained_avatar
 from autoavatar_jax.sharding import data_mesh
 from autoavatar_jax.train import train
@@ -145,13 +149,16 @@ def _record(subject: str, data_root: Path | None, config: ExperimentConfig) -> d
 # one staleness rule (`configs.stale`) compares these, and --force remakes what differs.
 _WHERE = ("subject", "data_root")
 _TRAINED = tuple(f"config.{section}" for section in TRAINED_SECTIONS)
+_SCORING = tuple(f"config.evaluation.{field.name}" for field in dataclasses.fields(EvaluationConfig)
+                 if field.name not in LATENT_FITTING_FIELDS)
 INPUTS = {
     "data": (*_WHERE, "config.data.frames", "config.data.sequences"),
     "cache": (*_WHERE, "config.data", "config.model.h_min", "config.model.h_max"),
     "train": (*_WHERE, *_TRAINED),
-    "eval": (*_WHERE, *_TRAINED, "config.evaluation"),
+    "eval": (*_WHERE, *_TRAINED, *_SCORING),
+    "latent_eval": (*_WHERE, *_TRAINED, "config.evaluation"),
     # An untrained row reads the training section for its seed only.
-    "untrained": (*_WHERE, "config.data", "config.model", "config.train.seed", "config.evaluation"),
+    "untrained": (*_WHERE, "config.data", "config.model", "config.train.seed", *_SCORING),
 }
 
 
@@ -168,7 +175,8 @@ def artefacts(subject: str, data_root: Path | None, config: ExperimentConfig, me
     for method in methods:
         record = _record(subject, data_root, config.with_method(method))
         made[f"train/{method}"] = ("train", record, f"training {method}")
-        made[f"eval/{method}"] = ("eval", record, f"evaluation {method}")
+        kind = "latent_eval" if method in LATENT_METHODS else "eval"
+        made[f"eval/{method}"] = (kind, record, f"evaluation {method}")
     return made
 
 

@@ -344,10 +344,10 @@ def test_scoring_refuses_a_run_trained_with_another_configuration(tiny_experimen
         dfaust._evaluate_method(cache, tiny_experiment, other, scan_fractions=None, show=False)
 
 
-def _stand_in_experiment(out, config, ledger=True):
-    """OUT as an experiment of config with 'ours' leaves it, each artefact an empty stand-in,
+def _stand_in_experiment(out, config, ledger=True, methods=("ours",)):
+    """OUT as an experiment of config with `methods` leaves it, each artefact an empty stand-in,
     experiment.json with the artefacts' records (ledger) or, as before those were kept, without."""
-    made = dfaust.artefacts("90001", None, config, ["ours"])
+    made = dfaust.artefacts("90001", None, config, methods)
     for name in made:
         for path in dfaust._paths(out, name):
             if path.suffix:
@@ -416,9 +416,10 @@ def test_force_remakes_exactly_the_stale_artefacts(tmp_path, capsys):
 def test_every_data_and_evaluation_field_makes_stale_what_reads_it(tmp_path):
     """Each field of the data section, changed alone, makes the cache, the training and every
     evaluation stale (the synthetic data too for its length, the only field it reads); each
-    field of the evaluation section the evaluations only. (The report is written anew by
+    field of the evaluation section the evaluations only, and those of the latent methods'
+    test-time fitting the latent methods' evaluations only. (The report is written anew by
     every run, from the evaluations.)"""
-    from autoavatar_jax.configs import DataConfig, EvaluationConfig, get_config
+    from autoavatar_jax.configs import LATENT_FITTING_FIELDS, DataConfig, EvaluationConfig, get_config
 
     changes = {
         "data": dict(crop_margin_m=0.2, outlier_distance_m=0.2, decimation_vertices=5000, points=512, frames=20,
@@ -430,15 +431,18 @@ def test_every_data_and_evaluation_field_makes_stale_what_reads_it(tmp_path):
     assert set(changes["data"]) == {field.name for field in dataclasses.fields(DataConfig)}
     assert set(changes["evaluation"]) == {field.name for field in dataclasses.fields(EvaluationConfig)}
     config = get_config("smoke")
-    _stand_in_experiment(tmp_path, config)
-    evaluations = {"eval/body", "eval/hold", "eval/ours"}
-    remade = {"data": {"cache-smoke", "train/ours"} | evaluations, "evaluation": evaluations}
+    methods = ["ours", "g_embed"]
+    _stand_in_experiment(tmp_path, config, methods=methods)
+    evaluations = {"eval/body", "eval/hold", "eval/ours", "eval/g_embed"}
+    remade = {"data": {"cache-smoke", "train/ours", "train/g_embed"} | evaluations, "evaluation": evaluations}
     for section, fields in changes.items():
         for field, value in fields.items():
             changed = get_config("smoke", {section: {field: value}})
             assert getattr(getattr(changed, section), field) != getattr(getattr(config, section), field)
-            stale = dfaust.stale_artefacts(tmp_path, dfaust.artefacts("90001", None, changed, ["ours"]), ["ours"])
+            stale = dfaust.stale_artefacts(tmp_path, dfaust.artefacts("90001", None, changed, methods), methods)
             expected = remade[section] | ({"data"} if field in ("frames", "sequences") else set())
+            if section == "evaluation" and field in LATENT_FITTING_FIELDS:
+                expected = {"eval/g_embed"}
             assert set(stale) == expected, (section, field, sorted(stale))
 
 
