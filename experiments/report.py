@@ -130,12 +130,32 @@ def markdown_tables(results: dict, settings: dict) -> str:
               "trained row with a prior was trained from that start. Rows marked 'paper' "
               "are the paper's Table 1 (real DFaust scans, subjects 50002 and 50004, full training); they "
               "are there for scale, not as a like-for-like comparison.", ""]
+    lines += _embedding_distances(results, settings)
     timings = settings.get("timings", {})
     if timings:
         lines += ["## Wall time per stage (s)", "", "| stage | seconds |", "|---|---|"]
         lines += [f"| {stage} | {seconds:.1f} |" for stage, seconds in timings.items()]
         lines.append("")
     return "\n".join(lines)
+
+
+def _embedding_distances(results: dict, settings: dict) -> list[str]:
+    """The latent rows' distance of each predicted embedding to the training frames' mean, as
+    Markdown lines (none without latent rows)."""
+    rows = [(name, method) for name in SETS for method in _ordered(results.get(name, {}))
+            if results[name][method].get("embedding_distance_to_mean")]
+    if not rows:
+        return []
+    steps = [str(s) for s in settings["evaluation"]["steps"]]
+    lines = ["## Latent methods: predicted embedding's distance to the training mean (RMS per component)", "",
+             "A rollout that collapses to the mean shape shows as a distance falling towards zero.", "",
+             "| set | method | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
+    for name, method in rows:
+        row = results[name][method]
+        values = row["embedding_distance_to_mean"]
+        lines.append(f"| {name} | {row.get('label', LABELS.get(method, method))} | "
+                     + " | ".join("-" if values.get(s) is None else f"{values[s]:.4f}" for s in steps) + " |")
+    return [*lines, ""]
 
 
 def write_results(out: Path, results: dict, settings: dict) -> None:

@@ -108,3 +108,20 @@ def test_the_latent_methods_go_through_the_shared_rollout_and_evaluation(latent_
     assert set(distances) == {"1", "2"} and all(d > 0 for d in distances.values())
     l_config = dataclasses.replace(config.model, method="l_embed")
     assert l_config.embedding_shape == (4, 4, 16) and l_config.unet_input_channels == 16 + 32
+
+
+def test_the_report_shows_the_latent_rows_distance_to_the_mean():
+    from experiments.report import markdown_tables
+
+    def row(label, **extra):
+        return {"label": label, "additions": [], "starts": 2, "scan_to_pred_mm": {"1": 1.0, "2": 2.0},
+                "volume_change_mse": {"2": 0.001}, **extra}
+
+    settings = {"subject": "90001", "preset": "smoke", "data_root": None, "evaluation": {"every": 12, "steps": [1, 2]}}
+    title = "## Latent methods: predicted embedding's distance to the training mean"
+    results = {name: {"ours": row("Ours")} for name in ("interpolation", "extrapolation")}
+    assert title not in markdown_tables(results, settings)
+    results["extrapolation"]["g_embed"] = row("G-embed", embedding_distance_to_mean={"1": 0.25, "2": 0.0312})
+    section = markdown_tables(results, settings).split(title)[1].split("## ")[0]
+    assert "| extrapolation | G-embed | 0.2500 | 0.0312 |" in section
+    assert "Ours" not in section and "interpolation" not in section

@@ -1,0 +1,110 @@
+"""How well the latent methods' test-time fit reconstructs a frame, against the frames training
+fitted, as JSON: what `evaluation.embedding_steps` is set from.
+
+python benchmarks/embedding_fit.py --run RUN [--cache CACHE] [--steps 0,25,50,100,200,400]
+    [--training-frames 26] [--tolerance 0.1]
+
+RUN is a trained g_embed or l_embed run. The evaluation's history frames (the T frames before
+every start of both sets) are fitted as the evaluation fits them (`evaluate.fitted_histories`,
+the run's evaluation settings) with each number of Adam steps in --steps; --training-frames
+frames spread evenly over the training split keep the embeddings training learnt. Every frame
+is decoded, meshed at the evaluation's resolution and scored as a prediction is, by its
+scan-to-prediction distance (mm). Printed: each mean, the history's over the training frames'
+(the ratio), the fit's seconds (compiles included), and the fewest steps whose ratio is within 1 + --tolerance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from autoavatar_jax.data.cache import Cache
+from autoavatar_jax.data.pipeline import load_device_cache, source_frame
+from autoavatar_jax.evaluate import fitted_histories, frame_mesh, reads_before, start_frames
+from autoavatar_jax.metrics import scan_to_prediction_mm
+from autoavatar_jax.runs import RunDir, load_run
+from experiments.report import SETS
+
+
+@jax.jit
+def _decoded(avatar, embedding, pose):
+    """The Frame of one embedding (*E) in one pose (75,), as the fit decodes it."""
+    return avatar.embedding_frame(embedding, jnp.broadcast_to(pose, (avatar.config.pose_frames, pose.shape[-1])))
+
+
+def _distance_mm(avatar, cache: Cache, settings, name: str, frame: int, embedding) -> float:
+    pose = jax.device_put(np.asarray(cache.arrays(name)["poses"][frame], np.float32))
+    surface = frame_mesh(avatar, _decoded(avatar, embedding, pose), settings)
+    if not len(surface.faces):
+        return float("nan")
+    return scan_to_prediction_mm(cache.scan(name, frame)[0], surface.vertices, surface.faces)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", type=Path, required=True, help="a trained g_embed or l_embed run")
+    parser.add_argument("--cache", type=Path, default=None, help="its cache (default: the one it was trained on)")
+    parser.add_argument("--steps", type=str, default="0,25,50,100,200,400", help="comma-separated step counts")
+    parser.add_argument("--training-frames", type=int, default=26)
+    parser.add_argument("--tolerance", type=float, default=0.1)
+    args = parser.parse_args(argv)
+    counts = sorted({int(s) for s in args.steps.split(",")})
+
+    cache = Cache(args.cache or RunDir(args.run).record()["cache"])
+    avatar, config = load_run(args.run, cache)
+    if not config.model.uses_latents:
+        raise ValueError(f"{args.run} trains {config.model.method}, not a latent method (g_embed, l_embed)")
+    settings = config.evaluation
+    history = config.model.history
+
+    training = load_device_cache(cache, "train", history=config.model.pose_frames - 1, rollout=1)
+    table = np.asarray(avatar.params["embeddings"])
+    chosen = np.linspace(0, len(table) - 1, args.training_frames).round().astype(int)
+    trained = [_distance_mm(avatar, cache, settings, *source_frame(training, i), table[i])
+               for i in tqdm(chosen, desc="training frames", unit="mesh")]
+
+    # Every start of both sets in one fit (one compiled program per step count): the
+    # sequences' frames end to end, each start shifted by its sequence's offset.
+    sources, starts, arrays, offset = [], [], {key: [] for key in ("points", "normals", "poses")}, 0
+    for split in SETS:
+        for name, first, stop in cache.split(split):
+            found = first + start_frames(stop - first, reads_before(config.model), settings.horizon, settings.every)
+            sequence = cache.arrays(name)
+            for key in arrays:
+                arrays[key].append(np.asarray(sequence[key]))
+            sources += [(name, int(start) - history + j) for start in found for j in range(history)]
+            starts += [offset + int(start) for start in found]
+            offset += len(sequence["poses"])
+    arrays = {key: np.concatenate(parts) for key, parts in arrays.items()}
+    rows = []
+    for count in counts:
+        began = time.perf_counter()
+        embeddings = np.asarray(fitted_histories(avatar, arrays, np.asarray(starts),
+                                                 dataclasses.replace(settings, embedding_steps=count)))
+        seconds = time.perf_counter() - began
+        embeddings = embeddings.reshape(len(sources), *embeddings.shape[2:])
+        distances = [_distance_mm(avatar, cache, settings, name, frame, embedding) for (name, frame), embedding
+                     in tqdm(zip(sources, embeddings), total=len(sources), desc=f"{count} steps", unit="mesh")]
+        rows.append({"steps": count, "history_mm": float(np.nanmean(distances)),
+                     "ratio": float(np.nanmean(distances) / np.nanmean(trained)), "fit_seconds": round(seconds, 1),
+                     "frames": len(distances)})
+    within = [row["steps"] for row in rows if row["ratio"] <= 1.0 + args.tolerance]
+    print(json.dumps({
+        "run": str(args.run), "method": config.model.method, "preset": config.preset,
+        "embedding_learning_rate": settings.embedding_learning_rate, "embedding_points": settings.embedding_points,
+        "mesh_resolution": settings.mesh_resolution, "training_frames": len(trained),
+        "training_mm": float(np.nanmean(trained)), "fits": rows, "tolerance": args.tolerance,
+        "fewest_steps_within_tolerance": within[0] if within else None,
+    }, indent=2))
+
+
+if __name__ == "__main__":
+    main()
