@@ -96,6 +96,7 @@ def main(argv=None) -> None:
         rows.append({"steps": count, "history_mm": float(np.nanmean(distances)),
                      "ratio": float(np.nanmean(distances) / np.nanmean(trained)), "fit_seconds": round(seconds, 1),
                      "frames": len(distances)})
+        tqdm.write(json.dumps({"training_mm": float(np.nanmean(trained)), **rows[-1]}))
     within = [row["steps"] for row in rows if row["ratio"] <= 1.0 + args.tolerance]
     print(json.dumps({
         "run": str(args.run), "method": config.model.method, "preset": config.preset,

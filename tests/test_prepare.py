@@ -409,6 +409,21 @@ def test_resumes_after_an_interruption(subject, tmp_path, monkeypatch):
     assert calls == []
 
 
+def test_worker_processes_prepare_the_same_cache(subject, tmp_path):
+    root, cache, _, arrays = subject
+    parallel = tmp_path / "parallel"
+    manifest = prepare.prepare_cache(root, SUBJECT, parallel, show_progress=False, workers=2)
+    for name in SEQUENCES:
+        made = loaded(parallel, name)
+        for key in prepare.ARRAY_NAMES:
+            np.testing.assert_array_equal(made[key], arrays[name][key], err_msg=f"{name} {key}")
+    assert files_under(parallel) == files_under(cache)
+    assert manifest["sequences"] == Cache(cache).manifest["sequences"]
+    with pytest.raises(ValueError, match="workers must be a positive number of processes, got 0"):
+        prepare.prepare_cache(root, SUBJECT, tmp_path / "none", show_progress=False, workers=0)
+    assert not (tmp_path / "none").exists()
+
+
 def test_frames_of_other_scan_frames_are_not_reused(subject, tmp_path, monkeypatch):
     root, cache, _, arrays = subject
     copy = copy_cache(cache, tmp_path)

@@ -1,7 +1,8 @@
 """The one-off preprocessing cache: fitted poses, simplified scans, ground-truth heights, points.
 
 python -m autoavatar_jax.data.prepare --data-root DIR --subject ID --out CACHE
-    [--preset smoke|quick|paper] [--set data.points=N ...] [--split-like 50002] [--force] [--quiet]
+    [--preset smoke|quick|paper] [--set data.points=N ...] [--split-like 50002] [--workers N] [--force]
+    [--quiet]
 
 It reads the configuration's data section and height range (--help lists every field).
 
@@ -28,8 +29,12 @@ the next run deletes.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import contextlib
 import dataclasses
+import functools
 import hashlib
+import multiprocessing
 import os
 import shutil
 import sys
@@ -62,6 +67,10 @@ from autoavatar_jax.data.cache import (
     expected_shapes,
 )
 from autoavatar_jax.host import keep_freed_host_memory
+
+# Fewer frames than this are prepared in this process: a spawned worker's start (its imports,
+# about 3 s) outweighs sharing them.
+PARALLEL_FROM_FRAMES = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -400,7 +409,7 @@ def _finished_stats(cache, sequence, record, num_vertices) -> dict | None:
 def _assemble(frames_dir, num_frames, poses) -> dict[str, np.ndarray]:
     frames = []
     for t in range(num_frames):
-        frames.append(files.load_npz(os.path.join(frames_dir, f"{t:06d}.npz")))
+        frames.append(files.load_npz(_frame_path(frames_dir, t)))
     counts = {key: [len(f[key]) for f in frames] for key in ("scan_vertices", "scan_faces")}
     return {
         "poses": poses,
@@ -426,8 +435,14 @@ def _stats(arrays: dict, h_min: float) -> dict:
     }
 
 
-def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, settings, bar):
-    """Computes the missing frames of one sequence, then writes its arrays and marker."""
+def _prepare_frame_file(data_root, sequence, t, body_vertices, body_normals, settings, path) -> None:
+    """One frame's arrays (`prepare_frame`) into its own file: what a worker process runs."""
+    files.write_npz(path, _prepare_scan(data_root, sequence, t, body_vertices, body_normals, settings))
+
+
+def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, settings, bar, pool=None):
+    """Computes the missing frames of one sequence (in pool's processes, if any), then writes
+    its arrays and marker."""
     folder = os.path.join(cache, sequence.name)
     frames_dir = os.path.join(folder, FRAMES_DIR)
     files.remove_temporaries(folder)
@@ -437,15 +452,12 @@ def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, set
             shutil.rmtree(frames_dir)
         _write_json(os.path.join(frames_dir, FRAME_NUMBERS), record["frame_numbers"])
     poses = sequence_poses(data_root, sequence, np.asarray(body.model.rest_joints())[0])
-    body_vertices, body_normals = pose_body(body.model, poses)
-    for t in range(sequence.num_frames):
-        path = os.path.join(frames_dir, f"{t:06d}.npz")
-        if not os.path.isfile(path):
-            arrays = _prepare_scan(
-                data_root, sequence, t, body_vertices[t], body_normals[t], settings
-            )
-            files.write_npz(path, arrays)
-            bar.update(1)
+    body_vertices, body_normals = (np.asarray(a) for a in pose_body(body.model, poses))
+    missing = [t for t in range(sequence.num_frames) if not os.path.isfile(_frame_path(frames_dir, t))]
+    jobs = ([data_root] * len(missing), [sequence] * len(missing), missing, body_vertices[missing],
+            body_normals[missing], [settings] * len(missing), [_frame_path(frames_dir, t) for t in missing])
+    for _ in (map if pool is None else functools.partial(pool.map, chunksize=4))(_prepare_frame_file, *jobs):
+        bar.update(1)
     arrays = _assemble(frames_dir, sequence.num_frames, poses)
     for name in ARRAY_NAMES:
         files.write_npy(array_path(cache, sequence.name, name), arrays[name])
@@ -453,6 +465,10 @@ def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, set
     _write_json(os.path.join(folder, SEQUENCE_MARKER), {**record, "stats": stats})
     shutil.rmtree(frames_dir)
     return stats
+
+
+def _frame_path(frames_dir, t: int) -> str:
+    return os.path.join(frames_dir, f"{t:06d}.npz")
 
 
 def _frames_reusable(frames_dir, frame_numbers) -> bool:
@@ -470,8 +486,7 @@ def _done_frames(cache, sequence) -> int:
     frames_dir = os.path.join(cache, sequence.name, FRAMES_DIR)
     if not _frames_reusable(frames_dir, sequence.frames.tolist()):
         return 0
-    names = (f"{t:06d}.npz" for t in range(sequence.num_frames))
-    return sum(os.path.isfile(os.path.join(frames_dir, name)) for name in names)
+    return sum(os.path.isfile(_frame_path(frames_dir, t)) for t in range(sequence.num_frames))
 
 
 def _check_pairs(data_root, subject) -> None:
@@ -518,7 +533,7 @@ def _copy_body(data_root, out, body: SubjectBody) -> None:
 
 def prepare_cache(
     data_root, subject, out, config: ExperimentConfig | str = "quick", split_like=None,
-    show_progress: bool = True, force: bool = False,
+    show_progress: bool = True, force: bool = False, workers: int | None = None,
 ) -> dict:  # fmt: skip
     """Builds (or completes) the preprocessing cache of one subject; returns its manifest.
 
@@ -526,11 +541,16 @@ def prepare_cache(
     folder; config: an ExperimentConfig or a preset name (`configs.get_config`), whose data
     section and height range (model.h_min, model.h_max) it is prepared with; split_like: a
     subject whose paper split to use (see `formats.paper_split`); force: delete a cache made
-    with other settings instead of refusing it (one of these settings is kept). Per sequence
+    with other settings instead of refusing it (one of these settings is kept); workers: the
+    processes that prepare frames side by side (default one per available core, and none
+    beside this one for fewer than `PARALLEL_FROM_FRAMES` frames; the frames are the same
+    either way). Per sequence
     the cache holds poses (T,75), heights (T,N), points and normals (T,P,3) and the simplified
     scans (layout in `data.cache`). Finished frames and sequences are kept, so a re-run
     resumes; the manifest is written last.
     """
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be a positive number of processes, got {workers}")
     config = get_config(config) if isinstance(config, str) else config
     data_root = os.path.abspath(os.fspath(data_root))
     out = os.path.abspath(os.fspath(out))
@@ -547,11 +567,22 @@ def prepare_cache(
     _refuse_foreign(out)
     with files.owned_directory(out):
         return _prepare_owned(data_root, subject, out, sequences, split, split_like, body, settings, identity,
-                              show_progress, force)
+                              show_progress, force, workers)
+
+
+def _worker_pool(workers: int | None, frames: int):
+    """The process pool that prepares `frames` frames with `workers` processes (None: one per
+    available core), or None to prepare them here. Spawned, not forked: this process runs
+    jax's threads."""
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if frames >= PARALLEL_FROM_FRAMES else 1
+    if workers == 1:
+        return None
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _prepare_owned(data_root, subject, out, sequences, split, split_like, body, settings, identity, show_progress,
-                   force) -> dict:
+                   force, workers) -> dict:
     _open_cache(out, identity, force)
     _copy_body(data_root, out, body)
 
@@ -567,7 +598,8 @@ def _prepare_owned(data_root, subject, out, sequences, split, split_like, body, 
     total = sum(s.num_frames for s in sequences)
     done = total - sum(s.num_frames - _done_frames(out, s) for s in todo)
     started = time.perf_counter()
-    with tqdm(
+    pool = _worker_pool(workers, total - done)
+    with pool or contextlib.nullcontext(), tqdm(
         total=total, initial=done, desc="prepare", unit="frame", disable=not show_progress
     ) as bar:
         for sequence in sequences:
@@ -575,7 +607,7 @@ def _prepare_owned(data_root, subject, out, sequences, split, split_like, body, 
             if stats[sequence.name] is None:
                 bar.set_postfix_str(sequence.name)
                 stats[sequence.name] = _prepare_sequence(
-                    data_root, out, sequence, records[sequence.name], body, settings, bar
+                    data_root, out, sequence, records[sequence.name], body, settings, bar, pool
                 )
             elif os.path.isdir(os.path.join(folder, FRAMES_DIR)):
                 # Left by a run killed between writing the marker and removing the frames.
@@ -621,6 +653,8 @@ def main(argv=None) -> int:
     parser.add_argument("--split-like", default=None, help="use this subject's paper split")
     parser.add_argument("--force", action="store_true", help="delete a mismatched cache first")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes preparing frames side by side (default: one per available core)")
     add_config_arguments(parser)
     args = parser.parse_args(argv)
     started = time.perf_counter()
@@ -628,7 +662,7 @@ def main(argv=None) -> int:
         manifest = prepare_cache(
             args.data_root, args.subject, args.out, config_from_arguments(args),
             split_like=args.split_like,
-            show_progress=not args.quiet, force=args.force,
+            show_progress=not args.quiet, force=args.force, workers=args.workers,
         )  # fmt: skip
     except (ValueError, OSError) as error:
         print(f"error: {files.describe_error(error)}", file=sys.stderr)
