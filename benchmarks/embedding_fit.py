@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -96,7 +97,7 @@ def main(argv=None) -> None:
         rows.append({"steps": count, "history_mm": float(np.nanmean(distances)),
                      "ratio": float(np.nanmean(distances) / np.nanmean(trained)), "fit_seconds": round(seconds, 1),
                      "frames": len(distances)})
-        tqdm.write(json.dumps({"training_mm": float(np.nanmean(trained)), **rows[-1]}))
+        tqdm.write(json.dumps({"training_mm": float(np.nanmean(trained)), **rows[-1]}), file=sys.stderr)
     within = [row["steps"] for row in rows if row["ratio"] <= 1.0 + args.tolerance]
     print(json.dumps({
         "run": str(args.run), "method": config.model.method, "preset": config.preset,
