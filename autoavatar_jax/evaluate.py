@@ -32,7 +32,7 @@ from autoavatar_jax.metrics import inside_fractions, scan_inside, scan_to_predic
 from autoavatar_jax.model.additions import with_body_prior
 from autoavatar_jax.model.autoavatar import Frame, ModelConfig
 from autoavatar_jax.model.avatar import Avatar, Rollout, rollout, rollout_at
-from autoavatar_jax.model.fitting import fit_embeddings, frame_points, training_mean
+from autoavatar_jax.model.fitting import fit_embeddings, fitted_frame, frame_points, training_mean
 from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.sharding import replicate, shard_leading
 
@@ -203,7 +203,8 @@ class ScanFractions:
 @dataclasses.dataclass(frozen=True)
 class StepRecord:
     """One rollout step of one start: the sequence, the start's index among the sequence's
-    starts and its first predicted frame, the 1-based step and the frame it predicts.
+    starts and its first predicted frame, the 1-based step and the frame it predicts (step 0:
+    for the latent methods, the fitted history's last frame, scored as a prediction is).
     distance_mm: scan-to-prediction (NaN when the prediction has no surface), None for a step
     meshed without being reported; volume_change: the MSE of this step against the one
     before (None where not computed); mesh when the caller asked for it; the SDF queries the
@@ -224,7 +225,7 @@ class StepRecord:
 
     @property
     def reported(self) -> bool:
-        return self.distance_mm is not None
+        return self.distance_mm is not None and self.step > 0
 
 
 def steps_to_compute(config: ModelConfig, settings: EvaluationConfig, inside: bool, extra=()) -> tuple | None:
@@ -271,6 +272,8 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
     keep = np.asarray(avatar.context.extremity) < 0.5
     offsets = None if scan_fractions is None else jnp.asarray(scan_fractions.offsets, jnp.float32)
     for s, start in enumerate(int(t) for t in starts):
+        if histories is not None:
+            yield _history_record(avatar, cache, name, s, start, histories[s, -1], settings)
         fractions = {}
         if scan_fractions is not None:
             centers = scan_fractions.registrations[name]
@@ -295,6 +298,53 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
             yield StepRecord(name, s, start, step, target, distance, volume, surface if keep_mesh(s, step) else None,
                              surface.queries, surface.dense_queries,
                              None if distances is None else float(distances[s, step - 1]))
+
+
+def _scored_mesh(cache: Cache, name: str, frame: int, surface: MeshResult) -> float:
+    """A mesh's scan-to-prediction distance to frame `frame` of sequence `name` (mm; NaN for
+    a mesh with no surface)."""
+    if not len(surface.faces):
+        return float("nan")
+    return scan_to_prediction_mm(cache.scan(name, frame)[0], surface.vertices, surface.faces)
+
+
+_fitted_frame = jax.jit(fitted_frame)
+
+
+def _history_record(avatar: Avatar, cache: Cache, name: str, index: int, start: int, embedding,
+                    settings: EvaluationConfig) -> StepRecord:
+    """Step 0 of a latent method's start: the last fitted history frame (start - 1) decoded
+    from its embedding (*E), meshed and scored as a prediction is."""
+    pose = jax.device_put(np.asarray(cache.arrays(name)["poses"][start - 1], np.float32))
+    surface = frame_mesh(avatar, _fitted_frame(avatar, embedding, pose), settings)
+    return StepRecord(name, index, start, 0, start - 1, _scored_mesh(cache, name, start - 1, surface), None, None,
+                      surface.queries, surface.dense_queries)
+
+
+# How many training frames `training_frames_mm` scores: spread evenly over the training split.
+TRAINING_REFERENCE_FRAMES = 26
+
+
+def training_frames_mm(avatar: Avatar, cache: Cache, settings: EvaluationConfig,
+                       count: int = TRAINING_REFERENCE_FRAMES) -> float:
+    """The latent methods' reference for their fitted histories: the mean scan-to-prediction
+    distance (mm) of `count` training frames, spread evenly over the training split, each
+    decoded from the embedding training learnt for it (the embeddings' table is over the
+    training ranges that hold a window, as `data.pipeline.split_frames` counts them)."""
+    length = avatar.config.pose_frames
+    frames = [(name, t) for name, first, stop in cache.split("train") if stop - first >= length
+              for t in range(first, stop)]
+    table = avatar.params["embeddings"]
+    if len(frames) != table.shape[0]:
+        raise ValueError(f"the avatar holds {table.shape[0]} training embeddings, the cache's training split "
+                         f"{len(frames)} frames: it was trained on another split")
+    distances = []
+    for index in np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int):
+        name, t = frames[index]
+        pose = jax.device_put(np.asarray(cache.arrays(name)["poses"][t], np.float32))
+        surface = frame_mesh(avatar, _fitted_frame(avatar, table[index], pose), settings)
+        distances.append(_scored_mesh(cache, name, t, surface))
+    return _mean(distances)
 
 
 def fitted_histories(avatar: Avatar, arrays: dict, starts, settings: EvaluationConfig):
@@ -338,8 +388,10 @@ def summarise(records: list[StepRecord], settings: EvaluationConfig) -> dict:
     """Means over every start of a split's reported records: {"scan_to_pred_mm": {step: mm},
     "volume_change_mse": {step: mse} or None (when any start lacks it), "starts": S,
     "missing_surfaces": how many predictions had none, "query_ratio": SDF queries made over a
-    dense grid's}."""
+    dense grid's}; for the latent methods also "embedding_distance_to_mean" {step: RMS} and
+    "history_fit_mm", the fitted histories' last frames' distance (their step-0 records)."""
     reported = [r for r in records if r.reported]
+    histories = [r.distance_mm for r in records if r.step == 0]
     by_step = {step: [r for r in reported if r.step == step] for step in settings.steps}
     volume = None
     volume_records = [r for r in reported if r.step in settings.volume_steps]
@@ -349,6 +401,8 @@ def summarise(records: list[StepRecord], settings: EvaluationConfig) -> dict:
     if reported and reported[0].embedding_distance is not None:
         latent["embedding_distance_to_mean"] = {str(step): _mean([r.embedding_distance for r in rs])
                                                 for step, rs in by_step.items()}
+    if histories:
+        latent["history_fit_mm"] = _mean(histories)
     return {
         **latent,
         "scan_to_pred_mm": {str(step): _mean([r.distance_mm for r in rs]) for step, rs in by_step.items()},

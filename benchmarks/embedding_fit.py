@@ -23,22 +23,17 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 from autoavatar_jax.data.cache import Cache
-from autoavatar_jax.data.pipeline import load_device_cache, source_frame
-from autoavatar_jax.evaluate import fitted_histories, frame_mesh, reads_before, start_frames
+from autoavatar_jax.evaluate import fitted_histories, frame_mesh, reads_before, start_frames, training_frames_mm
 from autoavatar_jax.metrics import scan_to_prediction_mm
+from autoavatar_jax.model.fitting import fitted_frame
 from autoavatar_jax.runs import RunDir, load_run
 from experiments.report import SETS
 
-
-@jax.jit
-def _decoded(avatar, embedding, pose):
-    """The Frame of one embedding (*E) in one pose (75,), as the fit decodes it."""
-    return avatar.embedding_frame(embedding, jnp.broadcast_to(pose, (avatar.config.pose_frames, pose.shape[-1])))
+_decoded = jax.jit(fitted_frame)
 
 
 def _distance_mm(avatar, cache: Cache, settings, name: str, frame: int, embedding) -> float:
@@ -66,11 +61,7 @@ def main(argv=None) -> None:
     settings = config.evaluation
     history = config.model.history
 
-    training = load_device_cache(cache, "train", history=config.model.pose_frames - 1, rollout=1)
-    table = np.asarray(avatar.params["embeddings"])
-    chosen = np.linspace(0, len(table) - 1, args.training_frames).round().astype(int)
-    trained = [_distance_mm(avatar, cache, settings, *source_frame(training, i), table[i])
-               for i in tqdm(chosen, desc="training frames", unit="mesh")]
+    trained = training_frames_mm(avatar, cache, settings, args.training_frames)
 
     # Every start of both sets in one fit (one compiled program per step count): the
     # sequences' frames end to end, each start shifted by its sequence's offset.
@@ -95,15 +86,15 @@ def main(argv=None) -> None:
         distances = [_distance_mm(avatar, cache, settings, name, frame, embedding) for (name, frame), embedding
                      in tqdm(zip(sources, embeddings), total=len(sources), desc=f"{count} steps", unit="mesh")]
         rows.append({"steps": count, "history_mm": float(np.nanmean(distances)),
-                     "ratio": float(np.nanmean(distances) / np.nanmean(trained)), "fit_seconds": round(seconds, 1),
+                     "ratio": float(np.nanmean(distances) / trained), "fit_seconds": round(seconds, 1),
                      "frames": len(distances)})
-        tqdm.write(json.dumps({"training_mm": float(np.nanmean(trained)), **rows[-1]}), file=sys.stderr)
+        tqdm.write(json.dumps({"training_mm": trained, **rows[-1]}), file=sys.stderr)
     within = [row["steps"] for row in rows if row["ratio"] <= 1.0 + args.tolerance]
     print(json.dumps({
         "run": str(args.run), "method": config.model.method, "preset": config.preset,
         "embedding_learning_rate": settings.embedding_learning_rate, "embedding_points": settings.embedding_points,
-        "mesh_resolution": settings.mesh_resolution, "training_frames": len(trained),
-        "training_mm": float(np.nanmean(trained)), "fits": rows, "tolerance": args.tolerance,
+        "mesh_resolution": settings.mesh_resolution, "training_frames": args.training_frames,
+        "training_mm": trained, "fits": rows, "tolerance": args.tolerance,
         "fewest_steps_within_tolerance": within[0] if within else None,
     }, indent=2))
 

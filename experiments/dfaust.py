@@ -60,6 +60,7 @@ from autoavatar_jax.evaluate import (
     count_records,
     evaluate_sequence,
     summarise,
+    training_frames_mm,
     untrained_config,
 )
 from autoavatar_jax.host import keep_freed_host_memory
@@ -413,6 +414,11 @@ def _evaluate_avatar(cache: Cache, out: Path, row: str, avatar, evaluation, scan
                         meshes.append(report.MeshRecord(split, name, record.start, record.step,
                                                         record.mesh.vertices, record.mesh.faces))
         scores[split] = {**summarise(records, evaluation), "seconds": round(time.perf_counter() - started, 1)}
+    if avatar.config.uses_latents:
+        # What the fitted histories are held to: the training frames' own reconstruction.
+        reference = training_frames_mm(avatar, cache, evaluation)
+        for split in scores:
+            scores[split]["training_fit_mm"] = reference
     if keep_meshes:
         report.save_meshes(out / "eval" / f"{row}-meshes.npz", meshes)
     files.write_json(out / "eval" / f"{row}.json", scores)

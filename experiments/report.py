@@ -148,13 +148,18 @@ def _embedding_distances(results: dict, settings: dict) -> list[str]:
         return []
     steps = [str(s) for s in settings["evaluation"]["steps"]]
     lines = ["## Latent methods: predicted embedding's distance to the training mean (RMS per component)", "",
-             "A rollout that collapses to the mean shape shows as a distance falling towards zero.", "",
-             "| set | method | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
+             "A rollout that collapses to the mean shape shows as a distance falling towards zero. The "
+             "fitted history's last frame and training frames (with their learnt embeddings), scored as "
+             "predictions are (mm), show how good the history the rollout starts from is.", "",
+             "| set | method | " + " | ".join(steps) + " | history (mm) | training frames (mm) |",
+             "|---|---|" + "---|" * (len(steps) + 2)]
     for name, method in rows:
         row = results[name][method]
         values = row["embedding_distance_to_mean"]
+        fits = [row.get("history_fit_mm"), row.get("training_fit_mm")]
         lines.append(f"| {name} | {row.get('label', LABELS.get(method, method))} | "
-                     + " | ".join("-" if values.get(s) is None else f"{values[s]:.4f}" for s in steps) + " |")
+                     + " | ".join("-" if values.get(s) is None else f"{values[s]:.4f}" for s in steps) + " | "
+                     + " | ".join("-" if v is None else f"{v:.3f}" for v in fits) + " |")
     return [*lines, ""]
 
 

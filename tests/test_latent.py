@@ -11,7 +11,7 @@ import pytest
 
 from autoavatar_jax.configs import get_config
 from autoavatar_jax.data.cache import Cache
-from autoavatar_jax.evaluate import evaluate_sequence, summarise
+from autoavatar_jax.evaluate import evaluate_sequence, summarise, training_frames_mm
 from autoavatar_jax.model import latent
 from autoavatar_jax.model.fitting import embedding_loss, fit_embeddings, frame_points, training_mean
 from autoavatar_jax.runs import load_run
@@ -104,6 +104,12 @@ def test_the_latent_methods_go_through_the_shared_rollout_and_evaluation(latent_
     summary = summarise(records, settings)
     assert summary["starts"] >= 1 and set(summary["scan_to_pred_mm"]) == {"1", "2"}
     assert all(np.isfinite(v) for v in summary["scan_to_pred_mm"].values())
+    # Each start's fitted history is scored too, on the frame before its first prediction.
+    histories = [r for r in records if r.step == 0]
+    assert [(r.start_index, r.frame) for r in histories] == [(i, r.start - 1) for i, r in enumerate(histories)]
+    assert len(histories) == summary["starts"] and not any(r.reported for r in histories)
+    assert np.isfinite(summary["history_fit_mm"])
+    assert np.isfinite(training_frames_mm(avatar, cache, settings, count=2))
     distances = summary["embedding_distance_to_mean"]
     assert set(distances) == {"1", "2"} and all(d > 0 for d in distances.values())
     l_config = dataclasses.replace(config.model, method="l_embed")
@@ -121,7 +127,8 @@ def test_the_report_shows_the_latent_rows_distance_to_the_mean():
     title = "## Latent methods: predicted embedding's distance to the training mean"
     results = {name: {"ours": row("Ours")} for name in ("interpolation", "extrapolation")}
     assert title not in markdown_tables(results, settings)
-    results["extrapolation"]["g_embed"] = row("G-embed", embedding_distance_to_mean={"1": 0.25, "2": 0.0312})
+    results["extrapolation"]["g_embed"] = row("G-embed", embedding_distance_to_mean={"1": 0.25, "2": 0.0312},
+                                              history_fit_mm=2.0714, training_fit_mm=2.05)
     section = markdown_tables(results, settings).split(title)[1].split("## ")[0]
-    assert "| extrapolation | G-embed | 0.2500 | 0.0312 |" in section
+    assert "| extrapolation | G-embed | 0.2500 | 0.0312 | 2.071 | 2.050 |" in section
     assert "Ours" not in section and "interpolation" not in section

@@ -36,12 +36,16 @@ def frame_points(key, pool, normals, counts: tuple[int, int, int]):
     return pool[order[:surface]], normals[order[:surface]], jnp.clip(near, low, high), box
 
 
+def fitted_frame(avatar: Avatar, embedding, pose):
+    """The Frame a fit decodes: embedding (*E) in pose (75,), the pose held over the window."""
+    return avatar.embedding_frame(embedding, jnp.broadcast_to(pose, (avatar.config.pose_frames, pose.shape[-1])))
+
+
 def embedding_loss(avatar: Avatar, embedding, pose, points, weights: LossWeights | None = None):
     """The IGR loss of the frame decoded from embedding (*E) in pose (75,) against points
     (`frame_points`' four arrays), plus the embeddings' regularisation, as auto-decoding
     trains them."""
-    poses = jnp.broadcast_to(pose, (avatar.config.pose_frames, pose.shape[-1]))
-    frame = avatar.embedding_frame(embedding, poses)
+    frame = fitted_frame(avatar, embedding, pose)
     total, _ = igr_loss(functools.partial(avatar.sdf_and_gradient, frame), *points, weights or LossWeights())
     return total + EMBEDDING_REGULARISATION * jnp.sum(embedding**2)
 
