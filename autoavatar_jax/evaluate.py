@@ -287,9 +287,7 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
             surface = frame_mesh(avatar, frame_at(result, s, step, steps), settings)
             distance = volume = None
             if step in settings.steps:
-                distance = np.nan
-                if len(surface.faces):
-                    distance = scan_to_prediction_mm(cache.scan(name, target)[0], surface.vertices, surface.faces)
+                distance = _scored_mesh(cache, name, target, surface)
                 if fractions and step in settings.volume_steps:
                     (pred_a, scan_a), (pred_b, scan_b) = fractions[step - 1], fractions[step]
                     volume = volume_change_mse(np.stack([scan_a, scan_b]), np.stack([pred_a, pred_b]), keep)
