@@ -575,7 +575,8 @@ def _worker_pool(workers: int | None, frames: int):
     available core), or None to prepare them here. Spawned, not forked: this process runs
     jax's threads."""
     if workers is None:
-        workers = len(os.sched_getaffinity(0)) if frames >= PARALLEL_FROM_FRAMES else 1
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        workers = cores if frames >= PARALLEL_FROM_FRAMES else 1
     if workers == 1:
         return None
     return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
