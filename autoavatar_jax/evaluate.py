@@ -319,7 +319,8 @@ def _history_record(avatar: Avatar, cache: Cache, name: str, index: int, start: 
                       surface.queries, surface.dense_queries)
 
 
-# How many training frames `training_frames_mm` scores: spread evenly over the training split.
+# How many training frames `training_frames_mm` scores, spread evenly over the training split:
+# twice the default protocol's 13 starts, about a minute of meshing in `quick`.
 TRAINING_REFERENCE_FRAMES = 26
 
 

@@ -69,7 +69,7 @@ from autoavatar_jax.data.cache import (
 from autoavatar_jax.host import keep_freed_host_memory
 
 # Fewer frames than this are prepared in this process: a spawned worker's start (its imports,
-# about 3 s) outweighs sharing them.
+# seconds) outweighs sharing them (docs/experiments.md, section 4).
 PARALLEL_FROM_FRAMES = 100
 
 
