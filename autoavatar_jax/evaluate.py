@@ -309,14 +309,21 @@ def _scored_mesh(cache: Cache, name: str, frame: int, surface: MeshResult) -> fl
 _fitted_frame = jax.jit(fitted_frame)
 
 
+def embedding_mesh_mm(avatar: Avatar, cache: Cache, name: str, frame: int, embedding,
+                      settings: EvaluationConfig) -> tuple[float, MeshResult]:
+    """A latent method's embedding (*E) decoded in the pose of frame `frame` of sequence `name`
+    as the fit decodes it, meshed and scored as a prediction is: (mm, its mesh)."""
+    pose = jax.device_put(np.asarray(cache.arrays(name)["poses"][frame], np.float32))
+    surface = frame_mesh(avatar, _fitted_frame(avatar, embedding, pose), settings)
+    return _scored_mesh(cache, name, frame, surface), surface
+
+
 def _history_record(avatar: Avatar, cache: Cache, name: str, index: int, start: int, embedding,
                     settings: EvaluationConfig) -> StepRecord:
     """Step 0 of a latent method's start: the last fitted history frame (start - 1) decoded
     from its embedding (*E), meshed and scored as a prediction is."""
-    pose = jax.device_put(np.asarray(cache.arrays(name)["poses"][start - 1], np.float32))
-    surface = frame_mesh(avatar, _fitted_frame(avatar, embedding, pose), settings)
-    return StepRecord(name, index, start, 0, start - 1, _scored_mesh(cache, name, start - 1, surface), None, None,
-                      surface.queries, surface.dense_queries)
+    distance, surface = embedding_mesh_mm(avatar, cache, name, start - 1, embedding, settings)
+    return StepRecord(name, index, start, 0, start - 1, distance, None, None, surface.queries, surface.dense_queries)
 
 
 # How many training frames `training_frames_mm` scores, spread evenly over the training split:
@@ -337,13 +344,8 @@ def training_frames_mm(avatar: Avatar, cache: Cache, settings: EvaluationConfig,
     if len(frames) != table.shape[0]:
         raise ValueError(f"the avatar holds {table.shape[0]} training embeddings, the cache's training split "
                          f"{len(frames)} frames: it was trained on another split")
-    distances = []
-    for index in np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int):
-        name, t = frames[index]
-        pose = jax.device_put(np.asarray(cache.arrays(name)["poses"][t], np.float32))
-        surface = frame_mesh(avatar, _fitted_frame(avatar, table[index], pose), settings)
-        distances.append(_scored_mesh(cache, name, t, surface))
-    return _mean(distances)
+    chosen = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)
+    return _mean([embedding_mesh_mm(avatar, cache, *frames[i], table[i], settings)[0] for i in chosen])
 
 
 def fitted_histories(avatar: Avatar, arrays: dict, starts, settings: EvaluationConfig):

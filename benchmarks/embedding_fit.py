@@ -22,26 +22,19 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
 from autoavatar_jax.data.cache import Cache
-from autoavatar_jax.evaluate import fitted_histories, frame_mesh, reads_before, start_frames, training_frames_mm
-from autoavatar_jax.metrics import scan_to_prediction_mm
-from autoavatar_jax.model.fitting import fitted_frame
+from autoavatar_jax.evaluate import (
+    embedding_mesh_mm,
+    fitted_histories,
+    reads_before,
+    start_frames,
+    training_frames_mm,
+)
 from autoavatar_jax.runs import RunDir, load_run
 from experiments.report import SETS
-
-_decoded = jax.jit(fitted_frame)
-
-
-def _distance_mm(avatar, cache: Cache, settings, name: str, frame: int, embedding) -> float:
-    pose = jax.device_put(np.asarray(cache.arrays(name)["poses"][frame], np.float32))
-    surface = frame_mesh(avatar, _decoded(avatar, embedding, pose), settings)
-    if not len(surface.faces):
-        return float("nan")
-    return scan_to_prediction_mm(cache.scan(name, frame)[0], surface.vertices, surface.faces)
 
 
 def main(argv=None) -> None:
@@ -83,7 +76,7 @@ def main(argv=None) -> None:
                                                  dataclasses.replace(settings, embedding_steps=count)))
         seconds = time.perf_counter() - began
         embeddings = embeddings.reshape(len(sources), *embeddings.shape[2:])
-        distances = [_distance_mm(avatar, cache, settings, name, frame, embedding) for (name, frame), embedding
+        distances = [embedding_mesh_mm(avatar, cache, name, frame, embedding, settings)[0] for (name, frame), embedding
                      in tqdm(zip(sources, embeddings), total=len(sources), desc=f"{count} steps", unit="mesh")]
         rows.append({"steps": count, "history_mm": float(np.nanmean(distances)),
                      "ratio": float(np.nanmean(distances) / trained), "fit_seconds": round(seconds, 1),

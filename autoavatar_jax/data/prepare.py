@@ -435,9 +435,10 @@ def _stats(arrays: dict, h_min: float) -> dict:
     }
 
 
-def _prepare_frame_file(data_root, sequence, t, body_vertices, body_normals, settings, path) -> None:
+def _prepare_frame_file(data_root, sequence, settings, frames_dir, t, body_vertices, body_normals) -> None:
     """One frame's arrays (`prepare_frame`) into its own file: what a worker process runs."""
-    files.write_npz(path, _prepare_scan(data_root, sequence, t, body_vertices, body_normals, settings))
+    files.write_npz(_frame_path(frames_dir, t),
+                    _prepare_scan(data_root, sequence, t, body_vertices, body_normals, settings))
 
 
 def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, settings, bar, pool=None):
@@ -454,9 +455,9 @@ def _prepare_sequence(data_root, cache, sequence, record, body: SubjectBody, set
     poses = sequence_poses(data_root, sequence, np.asarray(body.model.rest_joints())[0])
     body_vertices, body_normals = (np.asarray(a) for a in pose_body(body.model, poses))
     missing = [t for t in range(sequence.num_frames) if not os.path.isfile(_frame_path(frames_dir, t))]
-    jobs = ([data_root] * len(missing), [sequence] * len(missing), missing, body_vertices[missing],
-            body_normals[missing], [settings] * len(missing), [_frame_path(frames_dir, t) for t in missing])
-    for _ in (map if pool is None else functools.partial(pool.map, chunksize=4))(_prepare_frame_file, *jobs):
+    prepare = functools.partial(_prepare_frame_file, data_root, sequence, settings, frames_dir)
+    mapped = map if pool is None else functools.partial(pool.map, chunksize=4)
+    for _ in mapped(prepare, missing, body_vertices[missing], body_normals[missing]):
         bar.update(1)
     arrays = _assemble(frames_dir, sequence.num_frames, poses)
     for name in ARRAY_NAMES:
