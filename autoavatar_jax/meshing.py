@@ -251,18 +251,29 @@ def mesh_sdf(
         near = (np.abs(corner).max(axis=1) <= reach) & (np.abs(corner).min(axis=1) <= reach / 2)
         # A sign change between corners proves a crossing whatever the Lipschitz bound.
         crossing = (corner < 0).any(axis=1) & (corner > 0).any(axis=1)
-        parents = active[near | crossing]
-        active = (2 * parents[:, None, :] + _CORNERS).reshape(-1, 3)
+        refined = near | crossing
+        parents, shared = active[refined], corner[refined]
+        # Child c of a parent shares the parent's corner c, whose value is known: a child
+        # holding a point of the level set has it within its diagonal D/2 of that corner.
+        holds = np.abs(shared) <= reach / 2  # (M,8)
+        children = (2 * parents[:, None, :] + _CORNERS)  # (M,8,3) in the child level's units
+        active = children[holds]
 
         child = stride // 2
-        lattice = (parents * stride) @ strides
-        wanted = np.zeros(flat_known.size, bool)
-        wanted[(lattice[:, None] + (_CHILD_LATTICE * child) @ strides).reshape(-1)] = True
-        ids = np.flatnonzero(wanted & ~flat_known)
+        child_corners = (_CORNERS * child) @ strides
+        ids = np.unique((active * child) @ strides)[:, None] + child_corners
+        ids = np.unique(ids)
+        ids = ids[~flat_known[ids]]
         flat_values[ids] = _evaluate(sdf, sdf_args, grid, ids, chunk)
         flat_known[ids] = True
         view = (slice(None, None, child),) * 3
         _upsample_fill(values[view], known[view])
+        # A child proven empty lies on one side of the level, that of its known corner: its
+        # other corners take that corner's value, where a parent's interpolation could cross.
+        empty_corners = ((children[~holds] * child) @ strides)[:, None] + child_corners
+        unknown = ~flat_known[empty_corners]
+        flat_values[empty_corners[unknown]] = np.broadcast_to(
+            (shared[~holds] + level)[:, None], empty_corners.shape)[unknown]
 
     # Interpolated values only carry a sign; keeping them a voxel from the level stops marching
     # cubes from ever placing a vertex near them.

@@ -29,8 +29,10 @@ import argparse
 import dataclasses
 import shutil
 import sys
+import threading
 import time
 import warnings
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +98,10 @@ def parse_args(argv=None):
     parser.add_argument("--devices", type=int, default=None,
                         help="devices to train and evaluate on (default: every visible one)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--serial", action="store_true",
+                        help="one stage at a time (by default the evaluations run beside the trainings, each "
+                             "method's once it is trained: every stage's time then includes the other's share "
+                             "of the machine)")
     add_config_arguments(parser)
     return parser.parse_args(argv)
 
@@ -271,13 +277,16 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     timings_path = out / "timings.json"
     timings = files.read_json(timings_path) if timings_path.exists() else {}
 
+    timings_lock = threading.Lock()
+
     def timed(stage: str, started: float, skipped_if_done: bool = False) -> None:
         # Data and preprocessing check their own outputs and return at once when they exist:
         # the time that counts is the one of the run that made them.
-        if skipped_if_done and stage in timings:
-            return
-        timings[stage] = round(time.perf_counter() - started, 2)
-        files.write_json(timings_path, timings)
+        with timings_lock:
+            if skipped_if_done and stage in timings:
+                return
+            timings[stage] = round(time.perf_counter() - started, 2)
+            files.write_json(timings_path, timings)
 
     started = time.perf_counter()
     if args.data_root is None:
@@ -304,11 +313,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     timed("preprocessing", started, skipped_if_done=True)
 
     for method in methods:
-        started = time.perf_counter()
-        print(f"[3/{NUM_STAGES}] training {method}", flush=True)
-        if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show, args.devices):
-            timed(f"training {method}", started)
-
+        _needs_training(out / "train" / method, config.with_method(method), args.resume)
     evaluation = config.evaluation
     registrations, skipped = cache.registrations([name for split in report.SETS for name, _, _ in cache.split(split)])
     if skipped:
@@ -317,18 +322,33 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     if registrations is not None:
         offsets = cube_offsets(evaluation.seed, evaluation.cube_points, evaluation.cube_size)
         scan_fractions = ScanFractions(cache, registrations, offsets)
-    for method in (*UNTRAINED, *methods):
-        path = out / "eval" / f"{method}.json"
-        if path.exists():
-            print(f"[4/{NUM_STAGES}] evaluating {method}: done before, {path}")
-            continue
+
+    def train_method(method: str) -> None:
         started = time.perf_counter()
-        print(f"[4/{NUM_STAGES}] evaluating {method}" + (" (untrained)" if method in UNTRAINED else ""), flush=True)
-        if method in UNTRAINED:
-            _evaluate_untrained(cache, out, config, method, scan_fractions, show, args.devices)
+        print(f"[3/{NUM_STAGES}] training {method}", flush=True)
+        if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show, args.devices):
+            timed(f"training {method}", started)
+
+    def evaluate_row(row: str) -> None:
+        path = out / "eval" / f"{row}.json"
+        if path.exists():
+            print(f"[4/{NUM_STAGES}] evaluating {row}: done before, {path}")
+            return
+        started = time.perf_counter()
+        print(f"[4/{NUM_STAGES}] evaluating {row}" + (" (untrained)" if row in UNTRAINED else ""), flush=True)
+        if row in UNTRAINED:
+            _evaluate_untrained(cache, out, config, row, scan_fractions, show, args.devices)
         else:
-            _evaluate_method(cache, out, config.with_method(method), scan_fractions, show, args.devices)
-        timed(f"evaluation {method}", started)
+            _evaluate_method(cache, out, config.with_method(row), scan_fractions, show, args.devices)
+        timed(f"evaluation {row}", started)
+
+    if args.serial:
+        for method in methods:
+            train_method(method)
+        for row in (*UNTRAINED, *methods):
+            evaluate_row(row)
+    else:
+        train_beside_evaluation(methods, train_method, evaluate_row)
 
     started = time.perf_counter()
     print(f"[5/{NUM_STAGES}] report", flush=True)
@@ -351,18 +371,54 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     return 0
 
 
+def train_beside_evaluation(methods, train_method, evaluate_row) -> None:
+    """Trains `methods` in order in a thread of their own while this one evaluates the
+    untrained rows and then each method as soon as its training is done. Neither stage alone
+    keeps every core busy (XLA compiles on one, meshing and scoring run numpy and trimesh on
+    one), so side by side they finish sooner, with the same results: every computation is the
+    one it is run alone. A training's error is raised here, where its evaluation waits for it;
+    an evaluation's ends the run, leaving the training thread's run to --resume."""
+    trained = {method: Future() for method in methods}
+
+    def train_all() -> None:
+        for index, method in enumerate(methods):
+            try:
+                train_method(method)
+            except BaseException as error:
+                for later in methods[index:]:
+                    trained[later].set_exception(error)
+                return
+            trained[method].set_result(None)
+
+    threading.Thread(target=train_all, name="training", daemon=True).start()
+    for row in UNTRAINED:
+        evaluate_row(row)
+    for method in methods:
+        trained[method].result()
+        evaluate_row(method)
+
+
+def _needs_training(run_dir: Path, config: ExperimentConfig, resume: bool) -> bool:
+    """Whether a method's run is still to train; a run stopped part way without resume is
+    refused, before any stage starts."""
+    run = RunDir(run_dir)
+    if not run.exists():
+        return True
+    step = run.latest_step()
+    if step == config.train.total_steps:
+        return False
+    if not resume:
+        raise ValueError(f"the training of {config.model.method} in {run_dir} stopped at step {step} of "
+                         f"{config.train.total_steps}; pass --resume to continue it")
+    return True
+
+
 def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume: bool, show: bool,
                   devices: int | None = None) -> bool:
     """Trains one method unless its run is finished; True when it trained."""
-    run = RunDir(run_dir)
-    if run.exists():
-        step = run.latest_step()
-        if step == config.train.total_steps:
-            print(f"      finished before ({step} steps): {run_dir}")
-            return False
-        if not resume:
-            raise ValueError(f"the training of {config.model.method} in {run_dir} stopped at step {step} of "
-                             f"{config.train.total_steps}; pass --resume to continue it")
+    if not _needs_training(run_dir, config, resume):
+        print(f"      finished before ({RunDir(run_dir).latest_step()} steps): {run_dir}")
+        return False
     state = train(cache, run_dir, config, resume=resume, show_progress=show, devices=devices)
     print(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
     return True

@@ -3,6 +3,7 @@ its re-run, its refusals of bad input."""
 
 import dataclasses
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -503,6 +504,41 @@ def test_the_devices_reach_the_training(tiny_experiment, tiny_subject, experimen
     with pytest.raises(Trained) as trained:
         dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args, "--devices", "1"])
     assert trained.value.args == ("pose", 1)
+
+
+def test_evaluations_run_beside_the_trainings_each_after_its_own():
+    """The untrained rows are scored while the first method trains (its training waits for
+    them here, which one stage at a time could not), and each method once it is trained."""
+    events, hold_scored = [], threading.Event()
+
+    def train_method(method):
+        if method == "ours":
+            assert hold_scored.wait(timeout=60), "the untrained rows were not scored beside the training"
+        events.append(("train", method))
+
+    def evaluate_row(row):
+        events.append(("evaluate", row))
+        if row == "hold":
+            hold_scored.set()
+
+    dfaust.train_beside_evaluation(["ours", "pose"], train_method, evaluate_row)
+    assert sorted(events) == sorted([("evaluate", r) for r in ("body", "hold", "ours", "pose")]
+                                    + [("train", m) for m in ("ours", "pose")])
+    for method in ("ours", "pose"):
+        assert events.index(("train", method)) < events.index(("evaluate", method))
+
+
+def test_a_training_error_beside_the_evaluations_is_raised_and_nothing_after_it_runs():
+    evaluated, trained = [], []
+
+    def train_method(method):
+        if method == "pose_dpose":
+            raise RuntimeError("pose_dpose diverged")
+        trained.append(method)
+
+    with pytest.raises(RuntimeError, match="pose_dpose diverged"):
+        dfaust.train_beside_evaluation(["ours", "pose_dpose", "pose"], train_method, evaluated.append)
+    assert trained == ["ours"] and evaluated == ["body", "hold", "ours"]
 
 
 def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_subject, capsys):
