@@ -211,7 +211,9 @@ def mesh_sdf(
     longest axis must have start_resolution * 2**L cells and every axis a multiple of 2**L (what
     `grid_for_box` builds). A cell of diagonal D is refined into its 8 children unless it cannot
     hold the level set: it stays active when every corner has |sdf - level| <= D * lipschitz and
-    the nearest one <= D/2 * lipschitz, or when its corners change sign. This is exact (the mesh
+    the nearest one <= D/2 * lipschitz, or when its corners change sign; of its children only
+    those whose corner shared with it has |sdf - level| <= D/2 * lipschitz are evaluated, the
+    others taking that corner's value (they lie on its side of the level). This is exact (the mesh
     equals `dense_mesh`'s) for an SDF whose Lipschitz constant is at most `lipschitz` (1 for a
     true distance; raise it for a learnt SDF whose gradient norm exceeds 1).
     Returns vertices (V,3) float32 and faces (F,3) int32 (empty, with queries still counted,

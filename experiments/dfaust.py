@@ -1,7 +1,8 @@
 """`python -m experiments.dfaust`: the DFaust experiment, from raw files to the paper's table.
 
 Stages: 4D data -> preprocessing -> training (one run per method) -> evaluation (the paper's
-rollout protocol on the interpolation and extrapolation sets) -> report. With no --data-root
+rollout protocol on the interpolation and extrapolation sets) -> report; the evaluations run
+beside the trainings, each method's once it is trained (--serial: one stage at a time). With no --data-root
 the built-in synthetic subject 90001 is generated under --out; with --data-root a real
 DFaust/AMASS tree is read in place. The configuration is a preset (--preset smoke is a first
 run in minutes) with any field overridden by --set section.field=value (--help lists them).
@@ -364,7 +365,8 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     timed("report", started)
     report_settings = {"subject": subject, "preset": config.preset, "data_root": record["data_root"],
                        "evaluation": record["config"]["evaluation"], "config": record["config"], "methods": methods,
-                       "volume_change_skipped": skipped, "timings": timings}
+                       "volume_change_skipped": skipped, "timings": timings,
+                       "side_by_side": not args.serial}
     report.write_results(out, results, report_settings)
     print((out / "results.md").read_text())
     print(f"results in {out / 'results.md'}, {out / 'results.json'}, {out / 'error_vs_rollout.png'}, {out / 'renders'}")

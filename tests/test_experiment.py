@@ -60,6 +60,7 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     assert len(list((out / "renders").glob("*.png"))) >= 2
     timings = json.loads((out / "timings.json").read_text())
     assert {"data", "preprocessing", "training ours", "evaluation pose", "evaluation hold", "report"} <= set(timings)
+    assert "ran beside the trainings" in markdown
     # The meshes kept for the renders: each evaluation sequence's first start at both reported
     # steps, and every step of the GIF's (which here are the same two).
     meshes = report.load_meshes(out / "eval" / "ours-meshes.npz")
