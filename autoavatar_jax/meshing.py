@@ -195,6 +195,52 @@ def _upsample_fill(values: np.ndarray, known: np.ndarray) -> None:
     values[~known] = upsampled[~known]
 
 
+# The 26 neighbours of a grid point, in grid units, and their distances.
+_NEIGHBOURS = np.array([o for o in itertools.product((-1, 0, 1), repeat=3) if any(o)], np.int64)
+_NEIGHBOUR_DISTANCES = np.linalg.norm(_NEIGHBOURS, axis=1)
+
+
+def _signs_from_neighbours(ids, flat_values, flat_known, grid: GridSpec, level: float, lipschitz: float):
+    """Which of the grid points ids (P,) have a sign proven by an evaluated neighbour among
+    their 26 (|sdf - level| there above lipschitz times the distance between them), and that
+    sign: (P,) bool, (P,) float32 of +-1."""
+    shape = np.array(grid.shape)
+    points = np.stack(np.unravel_index(ids, grid.shape), axis=-1)[:, None, :] + _NEIGHBOURS  # (P,26,3)
+    on_grid = ((points >= 0) & (points < shape)).all(axis=-1)
+    neighbours = np.ravel_multi_index(tuple(np.clip(points, 0, shape - 1).transpose(2, 0, 1)), grid.shape)
+    offset = flat_values[neighbours] - level
+    proves = on_grid & flat_known[neighbours] & (np.abs(offset) > lipschitz * grid.voxel * _NEIGHBOUR_DISTANCES)
+    proven = proves.any(axis=1)
+    sign = np.sign(offset[np.arange(len(ids)), proves.argmax(axis=1)]).astype(np.float32)
+    return proven, sign
+
+
+def _evaluate_final_level(sdf, sdf_args, grid: GridSpec, ids, cell_corners, flat_values, flat_known, level: float,
+                          lipschitz: float, chunk: int) -> None:
+    """Values for the final grid's unknown points ids (P,), the corners of its cells that may
+    hold the level set (cell_corners (A,8) flat ids), written in place. Marching cubes reads
+    values only at the corners of the cells the level crosses and signs elsewhere, so a
+    point whose sign an evaluated neighbour proves is not evaluated unless one of its cells
+    turns out to cross. The points are taken in three rounds, those with three odd
+    coordinates first (the farthest from the coarser level's points), so that each round's
+    values can prove the next round's signs."""
+    odd = (np.stack(np.unravel_index(ids, grid.shape), axis=-1) % 2).sum(axis=1)
+    for parity in (3, 2, 1):
+        pending = ~flat_known[ids]
+        proven, sign = _signs_from_neighbours(ids[pending], flat_values, flat_known, grid, level, lipschitz)
+        # Any value of the proven sign will do unless a crossing asks for the exact one.
+        flat_values[ids[pending][proven]] = level + sign[proven] * grid.voxel
+        evaluated = ids[pending][~proven & (odd[pending] == parity)]
+        flat_values[evaluated] = _evaluate(sdf, sdf_args, grid, evaluated, chunk)
+        flat_known[evaluated] = True
+    corner = flat_values[cell_corners] - level
+    crossing = (corner < 0).any(axis=1) & (corner > 0).any(axis=1)
+    exact = np.unique(cell_corners[crossing])
+    exact = exact[~flat_known[exact]]
+    flat_values[exact] = _evaluate(sdf, sdf_args, grid, exact, chunk)
+    flat_known[exact] = True
+
+
 def mesh_sdf(
     sdf,
     sdf_args,
@@ -263,12 +309,8 @@ def mesh_sdf(
 
         child = stride // 2
         child_corners = (_CORNERS * child) @ strides
-        ids = np.unique((active * child) @ strides)[:, None] + child_corners
-        ids = np.unique(ids)
-        ids = ids[~flat_known[ids]]
-        flat_values[ids] = _evaluate(sdf, sdf_args, grid, ids, chunk)
-        flat_known[ids] = True
         view = (slice(None, None, child),) * 3
+        # The fill reads the coarser level's points only, which this level does not evaluate.
         _upsample_fill(values[view], known[view])
         # A child proven empty lies on one side of the level, that of its known corner: its
         # other corners take that corner's value, where a parent's interpolation could cross.
@@ -276,6 +318,15 @@ def mesh_sdf(
         unknown = ~flat_known[empty_corners]
         flat_values[empty_corners[unknown]] = np.broadcast_to(
             (shared[~holds] + level)[:, None], empty_corners.shape)[unknown]
+        cell_corners = ((active * child) @ strides)[:, None] + child_corners  # (A,8)
+        ids = np.unique(cell_corners)
+        ids = ids[~flat_known[ids]]
+        if child > 1:
+            flat_values[ids] = _evaluate(sdf, sdf_args, grid, ids, chunk)
+            flat_known[ids] = True
+        else:
+            _evaluate_final_level(sdf, sdf_args, grid, ids, cell_corners, flat_values, flat_known, level,
+                                  lipschitz, chunk)
 
     # Interpolated values only carry a sign; keeping them a voxel from the level stops marching
     # cubes from ever placing a vertex near them.

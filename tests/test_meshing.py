@@ -31,7 +31,7 @@ def assert_same_mesh(a, b):
     assert a.dense_queries == b.dense_queries == b.queries
 
 
-def test_sphere_equals_dense_with_a_third_of_the_queries():
+def test_sphere_equals_dense_with_under_an_eighth_of_the_queries():
     radius = 0.3
     grid = sphere_grid(radius, 64)
     fine = mesh_sdf(sphere_sdf, sphere_args(radius), grid)
@@ -39,7 +39,7 @@ def test_sphere_equals_dense_with_a_third_of_the_queries():
     assert_same_mesh(fine, dense)
     assert fine.vertices.dtype == np.float32 and fine.faces.dtype == np.int32
     assert fine.dense_queries == 65**3
-    assert fine.queries < 0.35 * fine.dense_queries
+    assert fine.queries < fine.dense_queries / 8
     distance = np.linalg.norm(fine.vertices - CENTRE, axis=1)
     np.testing.assert_allclose(distance, radius, atol=1e-3)
     mesh = trimesh.Trimesh(fine.vertices, fine.faces, process=False)
