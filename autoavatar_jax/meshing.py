@@ -259,7 +259,9 @@ def mesh_sdf(
     hold the level set: it stays active when every corner has |sdf - level| <= D * lipschitz and
     the nearest one <= D/2 * lipschitz, or when its corners change sign; of its children only
     those whose corner shared with it has |sdf - level| <= D/2 * lipschitz are evaluated, the
-    others taking that corner's value (they lie on its side of the level). This is exact (the mesh
+    others taking that corner's value (they lie on its side of the level); on the final grid a
+    point whose sign an evaluated neighbour proves is evaluated only when a cell it is a corner
+    of crosses the level (`_evaluate_final_level`). This is exact (the mesh
     equals `dense_mesh`'s) for an SDF whose Lipschitz constant is at most `lipschitz` (1 for a
     true distance; raise it for a learnt SDF whose gradient norm exceeds 1).
     Returns vertices (V,3) float32 and faces (F,3) int32 (empty, with queries still counted,

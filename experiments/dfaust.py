@@ -326,17 +326,17 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
 
     def train_method(method: str) -> None:
         started = time.perf_counter()
-        print(f"[3/{NUM_STAGES}] training {method}", flush=True)
+        _say(f"[3/{NUM_STAGES}] training {method}")
         if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show, args.devices):
             timed(f"training {method}", started)
 
     def evaluate_row(row: str) -> None:
         path = out / "eval" / f"{row}.json"
         if path.exists():
-            print(f"[4/{NUM_STAGES}] evaluating {row}: done before, {path}")
+            _say(f"[4/{NUM_STAGES}] evaluating {row}: done before, {path}")
             return
         started = time.perf_counter()
-        print(f"[4/{NUM_STAGES}] evaluating {row}" + (" (untrained)" if row in UNTRAINED else ""), flush=True)
+        _say(f"[4/{NUM_STAGES}] evaluating {row}" + (" (untrained)" if row in UNTRAINED else ""))
         if row in UNTRAINED:
             _evaluate_untrained(cache, out, config, row, scan_fractions, show, args.devices)
         else:
@@ -371,6 +371,11 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     print((out / "results.md").read_text())
     print(f"results in {out / 'results.md'}, {out / 'results.json'}, {out / 'error_vs_rollout.png'}, {out / 'renders'}")
     return 0
+
+
+def _say(line: str) -> None:
+    """One line of progress, written in one piece: the training thread writes beside this one."""
+    print(line + "\n", end="", flush=True)
 
 
 def train_beside_evaluation(methods, train_method, evaluate_row) -> None:
@@ -419,10 +424,10 @@ def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume:
                   devices: int | None = None) -> bool:
     """Trains one method unless its run is finished; True when it trained."""
     if not _needs_training(run_dir, config, resume):
-        print(f"      finished before ({RunDir(run_dir).latest_step()} steps): {run_dir}")
+        _say(f"      finished before ({RunDir(run_dir).latest_step()} steps): {run_dir}")
         return False
     state = train(cache, run_dir, config, resume=resume, show_progress=show, devices=devices)
-    print(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
+    _say(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
     return True
 
 
