@@ -365,8 +365,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     timed("report", started)
     report_settings = {"subject": subject, "preset": config.preset, "data_root": record["data_root"],
                        "evaluation": record["config"]["evaluation"], "config": record["config"], "methods": methods,
-                       "volume_change_skipped": skipped, "timings": timings,
-                       "side_by_side": not args.serial}
+                       "volume_change_skipped": skipped, "timings": timings}
     report.write_results(out, results, report_settings)
     print((out / "results.md").read_text())
     print(f"results in {out / 'results.md'}, {out / 'results.json'}, {out / 'error_vs_rollout.png'}, {out / 'renders'}")

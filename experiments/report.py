@@ -136,10 +136,9 @@ def markdown_tables(results: dict, settings: dict) -> str:
         lines += ["## Wall time per stage (s)", "", "| stage | seconds |", "|---|---|"]
         lines += [f"| {stage} | {seconds:.1f} |" for stage, seconds in timings.items()]
         lines.append("")
-        if settings.get("side_by_side"):
-            lines += ["The evaluations ran beside the trainings, each method's once it was trained, so the "
-                      "training and evaluation times overlap and each includes the other's share of the "
-                      "machine (`--serial` runs one stage at a time).", ""]
+        lines += ["Unless run with `--serial`, the evaluations run beside the trainings, each method's once "
+                  "it is trained, so training and evaluation times overlap and each includes the other's "
+                  "share of the machine.", ""]
     return "\n".join(lines)
 
 

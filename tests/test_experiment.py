@@ -60,7 +60,7 @@ def test_end_to_end_writes_the_table_plot_and_renders(tiny_experiment):
     assert len(list((out / "renders").glob("*.png"))) >= 2
     timings = json.loads((out / "timings.json").read_text())
     assert {"data", "preprocessing", "training ours", "evaluation pose", "evaluation hold", "report"} <= set(timings)
-    assert "ran beside the trainings" in markdown
+    assert "Unless run with `--serial`, the evaluations run beside the trainings" in markdown
     # The meshes kept for the renders: each evaluation sequence's first start at both reported
     # steps, and every step of the GIF's (which here are the same two).
     meshes = report.load_meshes(out / "eval" / "ours-meshes.npz")
@@ -321,7 +321,7 @@ def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_a
 
     monkeypatch.setattr(dfaust, "train", refuse)
     monkeypatch.setattr(dfaust, "evaluate_sequence", refuse)
-    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args]) == 0
+    assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args, "--serial"]) == 0
     printed = capsys.readouterr().out
     # Two trained methods, and the untrained body and hold.
     assert printed.count("finished before") == 2 and printed.count("done before") == 4
