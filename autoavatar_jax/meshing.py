@@ -28,10 +28,8 @@ import jax
 import numpy as np
 from skimage.measure import marching_cubes
 
-# Cell corner offsets (8,3) and the 3x3x3 lattice of a cell's 8 children (27,3), in the units of
-# the child level.
+# Cell corner offsets (8,3): corner c of a cell is also the corner shared with its child c.
 _CORNERS = np.array(list(itertools.product((0, 1), repeat=3)), np.int64)
-_CHILD_LATTICE = np.array(list(itertools.product((0, 1, 2), repeat=3)), np.int64)
 
 
 class GridSpec(NamedTuple):
