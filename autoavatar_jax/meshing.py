@@ -225,10 +225,11 @@ def _evaluate_final_level(sdf, sdf_args, grid: GridSpec, ids, cell_corners, flat
     odd = (np.stack(np.unravel_index(ids, grid.shape), axis=-1) % 2).sum(axis=1)
     for parity in (3, 2, 1):
         pending = ~flat_known[ids]
-        proven, sign = _signs_from_neighbours(ids[pending], flat_values, flat_known, grid, level, lipschitz)
+        waiting = ids[pending]
+        proven, sign = _signs_from_neighbours(waiting, flat_values, flat_known, grid, level, lipschitz)
         # Any value of the proven sign will do unless a crossing asks for the exact one.
-        flat_values[ids[pending][proven]] = level + sign[proven] * grid.voxel
-        evaluated = ids[pending][~proven & (odd[pending] == parity)]
+        flat_values[waiting[proven]] = level + sign[proven] * grid.voxel
+        evaluated = waiting[~proven & (odd[pending] == parity)]
         flat_values[evaluated] = _evaluate(sdf, sdf_args, grid, evaluated, chunk)
         flat_known[evaluated] = True
     corner = flat_values[cell_corners] - level

@@ -313,8 +313,8 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     print(f"      {len(cache.sequences)} sequences, {frames} frames")
     timed("preprocessing", started, skipped_if_done=True)
 
-    for method in methods:
-        _needs_training(out / "train" / method, config.with_method(method), args.resume)
+    # Checked for every method before any stage starts: a refusal comes at once.
+    to_train = [m for m in methods if _needs_training(out / "train" / m, config.with_method(m), args.resume)]
     evaluation = config.evaluation
     registrations, skipped = cache.registrations([name for split in report.SETS for name, _, _ in cache.split(split)])
     if skipped:
@@ -327,8 +327,13 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     def train_method(method: str) -> None:
         started = time.perf_counter()
         _say(f"[3/{NUM_STAGES}] training {method}")
-        if _train_method(cache, out / "train" / method, config.with_method(method), args.resume, show, args.devices):
-            timed(f"training {method}", started)
+        if method not in to_train:
+            _say(f"      finished before ({config.train.total_steps} steps): {out / 'train' / method}")
+            return
+        state = train(cache, out / "train" / method, config.with_method(method), resume=args.resume,
+                      show_progress=show, devices=args.devices)
+        _say(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
+        timed(f"training {method}", started)
 
     def evaluate_row(row: str) -> None:
         path = out / "eval" / f"{row}.json"
@@ -405,8 +410,8 @@ def train_beside_evaluation(methods, train_method, evaluate_row) -> None:
 
 
 def _needs_training(run_dir: Path, config: ExperimentConfig, resume: bool) -> bool:
-    """Whether a method's run is still to train; a run stopped part way without resume is
-    refused, before any stage starts."""
+    """Whether a method's run is still to train (not finished); a run stopped part way is
+    refused without resume."""
     run = RunDir(run_dir)
     if not run.exists():
         return True
@@ -416,17 +421,6 @@ def _needs_training(run_dir: Path, config: ExperimentConfig, resume: bool) -> bo
     if not resume:
         raise ValueError(f"the training of {config.model.method} in {run_dir} stopped at step {step} of "
                          f"{config.train.total_steps}; pass --resume to continue it")
-    return True
-
-
-def _train_method(cache: Cache, run_dir: Path, config: ExperimentConfig, resume: bool, show: bool,
-                  devices: int | None = None) -> bool:
-    """Trains one method unless its run is finished; True when it trained."""
-    if not _needs_training(run_dir, config, resume):
-        _say(f"      finished before ({RunDir(run_dir).latest_step()} steps): {run_dir}")
-        return False
-    state = train(cache, run_dir, config, resume=resume, show_progress=show, devices=devices)
-    _say(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
     return True
 
 
