@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
+from autoavatar_jax.body.observers import extremity_mask
 from autoavatar_jax.configs import EvaluationConfig, ExperimentConfig
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.meshing import MeshResult, grid_for_box, mesh_sdf
@@ -184,19 +185,46 @@ def height_errors(predicted, truth, h_min: float, h_max: float, signed: bool = F
     return jnp.sum(difference * valid, axis=(0, 2)) / jnp.maximum(jnp.sum(valid, axis=(0, 2)), 1)
 
 
-class ScanFractions:
-    """Inside fractions (V,) of the simplified scans at cube points around the registration
-    vertices, memoised per (sequence, frame): they are the same for every method."""
+def volume_change_vertices(body) -> np.ndarray:
+    """The registration vertices (V',) int whose volume change is scored: those off head,
+    hands and feet (`body.observers.extremity_mask` below 0.5), as the paper's metric reads
+    them. body: a `BodyModel`, or its skinning weights (N,J)."""
+    weights = getattr(body, "lbs_weights", body)
+    return np.flatnonzero(extremity_mask(np.asarray(weights)) < 0.5)
 
-    def __init__(self, cache: Cache, registrations: dict, offsets):
+
+class ScanFractions:
+    """Inside fractions (V',) of the simplified scans at cube points around the registration
+    vertices `vertices` (V',) int (None: all V of them), memoised per (sequence, frame): they
+    are the same for every method. `evaluate_sequence` tests its predictions at the same
+    vertices; `volume_change_vertices` names the ones the volume change reads, and the others
+    would cost their inside tests for nothing."""
+
+    def __init__(self, cache: Cache, registrations: dict, offsets, vertices=None):
         self.cache, self.registrations, self.offsets = cache, registrations, np.asarray(offsets)
+        counts = {np.shape(r)[1] for r in registrations.values()}
+        self.vertices = None if vertices is None else np.asarray(vertices, np.int64)
+        if self.vertices is not None and (self.vertices.ndim != 1 or not all(
+                np.all((self.vertices >= 0) & (self.vertices < count)) for count in counts)):
+            raise ValueError(f"ScanFractions: vertices must be indices (V',) into the registrations' "
+                             f"{', '.join(map(str, sorted(counts)))} vertices, got {self.vertices.shape} "
+                             f"from {self.vertices.min(initial=0)} to {self.vertices.max(initial=0)}")
         self._memo = {}
+
+    def centers(self, name: str, t: int) -> np.ndarray:
+        """The scored registration vertices (V',3) of frame t of sequence `name`."""
+        centers = np.asarray(self.registrations[name][t])
+        return centers if self.vertices is None else centers[self.vertices]
+
+    def scored(self, mask) -> np.ndarray:
+        """A per-vertex array (V,...) at the scored vertices (V',...)."""
+        return np.asarray(mask) if self.vertices is None else np.asarray(mask)[self.vertices]
 
     def __call__(self, name: str, t: int) -> np.ndarray:
         if (name, t) not in self._memo:
             vertices, faces = self.cache.scan(name, t)
             inside = lambda points: scan_inside(vertices, faces, points)  # noqa: E731
-            self._memo[name, t] = inside_fractions(inside, self.registrations[name][t], self.offsets)
+            self._memo[name, t] = inside_fractions(inside, self.centers(name, t), self.offsets)
         return self._memo[name, t]
 
 
@@ -243,7 +271,7 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
     """Scores the rollouts of one evaluation range [first, stop) of sequence `name`: starts
     every settings.every frames, every start rolled out at once, meshes and metrics only at
     the reported steps; yields a StepRecord per start and step. scan_fractions enables the
-    volume change (over vertices off head, hands and feet). keep_mesh(start_index, step)
+    volume change (over its vertices off head, hands and feet). keep_mesh(start_index, step)
     says which meshes the records carry; extra_steps are meshed (not scored) for the starts
     and steps it keeps. progress, a tqdm bar, advances once per record. With a mesh of
     several devices the starts roll out split over them (`sharded_rollouts`)."""
@@ -269,16 +297,18 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
         # a collapse to the mean shape shows as a distance falling to zero.
         offsets_from_mean = np.asarray(result.heights - training_mean(avatar))
         distances = np.sqrt(np.mean(offsets_from_mean.reshape(len(starts), settings.horizon, -1) ** 2, axis=-1))
-    keep = np.asarray(avatar.context.extremity) < 0.5
-    offsets = None if scan_fractions is None else jnp.asarray(scan_fractions.offsets, jnp.float32)
+    keep = offsets = None
+    if scan_fractions is not None:
+        keep = scan_fractions.scored(np.asarray(avatar.context.extremity) < 0.5)
+        offsets = jnp.asarray(scan_fractions.offsets, jnp.float32)
     for s, start in enumerate(int(t) for t in starts):
         if histories is not None:
             yield _history_record(avatar, cache, name, s, start, histories[s, -1], settings)
         fractions = {}
         if scan_fractions is not None:
-            centers = scan_fractions.registrations[name]
             for step in settings.inside_steps:
-                points = (jnp.asarray(centers[start + step - 1], jnp.float32)[:, None, :] + offsets[None])
+                centers = scan_fractions.centers(name, start + step - 1)
+                points = jnp.asarray(centers, jnp.float32)[:, None, :] + offsets[None]
                 flags = np.asarray(inside_test(avatar, frame_at(result, s, step, steps), points.reshape(-1, 3)))
                 fractions[step] = (flags.reshape(-1, len(offsets)).mean(axis=1),
                                    scan_fractions(name, start + step - 1))

@@ -53,6 +53,7 @@ from autoavatar_jax.evaluate import (
     rollouts,
     start_frames,
     steps_to_compute,
+    volume_change_vertices,
 )
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
 from autoavatar_jax.model import features as F
@@ -210,10 +211,11 @@ def main():
         report["volume_change"] = f"skipped: {skipped}"
     else:
         offsets = cube_offsets(settings.seed, settings.cube_points, settings.cube_size)
-        centers = jnp.asarray(registrations[args.sequence][start + step - 1], jnp.float32)
+        # The vertices the experiment scores: those off head, hands and feet.
+        scan = ScanFractions(cache, registrations, offsets, volume_change_vertices(cache.body()))
+        centers = jnp.asarray(scan.centers(args.sequence, start + step - 1), jnp.float32)
         points = (centers[:, None, :] + jnp.asarray(offsets, jnp.float32)[None]).reshape(-1, 3)
         _, inside_first, inside_seconds = _timed(lambda: inside_test(avatar, frame, points), args.repeats)
-        scan = ScanFractions(cache, registrations, offsets)
         started = time.perf_counter()
         scan(args.sequence, start + step - 1)
         report.update(prediction_inside_test_s=inside_seconds, prediction_inside_first_call_s=inside_first,

@@ -65,6 +65,7 @@ from autoavatar_jax.evaluate import (
     summarise,
     training_frames_mm,
     untrained_config,
+    volume_change_vertices,
 )
 from autoavatar_jax.host import keep_freed_host_memory
 from autoavatar_jax.metrics import cube_offsets
@@ -322,7 +323,7 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
     scan_fractions = None
     if registrations is not None:
         offsets = cube_offsets(evaluation.seed, evaluation.cube_points, evaluation.cube_size)
-        scan_fractions = ScanFractions(cache, registrations, offsets)
+        scan_fractions = ScanFractions(cache, registrations, offsets, volume_change_vertices(cache.body()))
 
     def train_method(method: str) -> None:
         started = time.perf_counter()

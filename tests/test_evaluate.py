@@ -20,6 +20,7 @@ from autoavatar_jax.evaluate import (
     start_bucket,
     start_frames,
     summarise,
+    volume_change_vertices,
 )
 from autoavatar_jax.metrics import inside_fractions, scan_inside
 from autoavatar_jax.model.additions import Additions
@@ -242,3 +243,10 @@ def test_scan_fractions_pair_frames_and_are_read_once(tiny_cache, monkeypatch):
     other, _ = real("jumping_jacks", 9)
     assert not np.array_equal(other, vertices)
     assert 0.2 < first.mean() < 0.8  # points around a surface: about half inside
+    scored = volume_change_vertices(cache.body())
+    assert 0 < len(scored) < len(expected)
+    subset = ScanFractions(cache, registrations, offsets, scored)
+    np.testing.assert_array_equal(subset.centers("jumping_jacks", 5), registrations["jumping_jacks"][5][scored])
+    np.testing.assert_array_equal(subset("jumping_jacks", 5), expected[scored])
+    with pytest.raises(ValueError, match="vertices must be indices"):
+        ScanFractions(cache, registrations, offsets, [0, len(expected)])
