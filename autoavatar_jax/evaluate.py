@@ -2,10 +2,11 @@
 evaluation sequence, reads the ground-truth height history only before its first frame and
 its own re-encoded predictions after, and is scored after 1, 2, 4, 8, 16 and 30 steps.
 
-All starts of a sequence roll out together: one jitted `model.avatar.rollout` `vmap`-ped over
-the starts, which keeps every step's `Frame`, so meshing and the inside tests only decode.
+All starts of an evaluation (every range of both sets) roll out together: one jitted
+`model.avatar.rollout` `vmap`-ped over the starts, which keeps every step's `Frame`, so meshing
+and the inside tests only decode.
 Head, hands and feet keep the features of each rollout's first predicted frame (the paper's
-inference setting). `evaluate_sequence` yields one `StepRecord` per start and step.
+inference setting). `evaluate_ranges` yields one `StepRecord` per start and step.
 
 The untrained rows (`UNTRAINED`) are scored by the same code: 'body' is the untrained 'pose'
 model with the body prior (the fitted body's own signed distance), 'hold' the untrained 'ours'
@@ -103,21 +104,20 @@ def rollouts(avatar: Avatar, inputs: RolloutInputs, warm_bracket: float = 0.0, s
     return Rollout(result.heights, kept, result.observed)
 
 
-# The most starts one compiled rollout takes; more roll out in chunks of this many.
+# The most starts one compiled rollout takes; more roll out in equal chunks of at most this many.
 ROLLOUT_CHUNK = 16
-# The fewest: a sequence with one start and one with two then share a compiled rollout, which
-# costs more to compile than a start to roll out at the sizes where single starts occur.
-SMALLEST_BUCKET = 2
 
 
 def start_bucket(count: int, devices: int = 1) -> int:
-    """How many starts the rollout of `count` starts is compiled for: the next power of two,
-    at least SMALLEST_BUCKET and at most ROLLOUT_CHUNK, made a multiple of `devices`. Padding
-    to these few sizes keeps one compiled rollout per method over sequences with different
-    numbers of starts."""
+    """How many starts the rollout of `count` starts is compiled for: all of them up to
+    ROLLOUT_CHUNK, beyond it the size of the fewest equal chunks of at most that many, made
+    a multiple of `devices`. The evaluation rolls out all its starts in one call
+    (`evaluate_ranges`), so this is one compilation per method and at most devices - 1 + the
+    chunks' rounding of padded starts."""
     if count < 1:
         raise ValueError(f"a rollout needs at least one start, got {count}")
-    bucket = min(max(SMALLEST_BUCKET, 1 << (count - 1).bit_length()), ROLLOUT_CHUNK)
+    chunks = -(-count // ROLLOUT_CHUNK)
+    bucket = -(-count // chunks)
     return -(-bucket // devices) * devices
 
 
@@ -196,7 +196,7 @@ def volume_change_vertices(body) -> np.ndarray:
 class ScanFractions:
     """Inside fractions (V',) of the simplified scans at cube points around the registration
     vertices `vertices` (V',) int (None: all V of them), memoised per (sequence, frame): they
-    are the same for every method. `evaluate_sequence` tests its predictions at the same
+    are the same for every method. `evaluate_ranges` tests its predictions at the same
     vertices; `volume_change_vertices` names the ones the volume change reads, and the others
     would cost their inside tests for nothing."""
 
@@ -268,64 +268,99 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
                       scan_fractions: ScanFractions | None = None,
                       keep_mesh: Callable[[int, int], bool] | None = None, extra_steps: tuple = (),
                       progress=None, mesh: Mesh | None = None) -> Iterator[StepRecord]:
-    """Scores the rollouts of one evaluation range [first, stop) of sequence `name`: starts
-    every settings.every frames, every start rolled out at once, meshes and metrics only at
-    the reported steps; yields a StepRecord per start and step. scan_fractions enables the
-    volume change (over its vertices off head, hands and feet). keep_mesh(start_index, step)
-    says which meshes the records carry; extra_steps are meshed (not scored) for the starts
-    and steps it keeps. progress, a tqdm bar, advances once per record. With a mesh of
-    several devices the starts roll out split over them (`sharded_rollouts`)."""
-    arrays = cache.arrays(name)
+    """`evaluate_ranges` of the one evaluation range [first, stop) of sequence `name`;
+    keep_mesh(start_index, step) and extra_steps are that range's."""
+    keep = None if keep_mesh is None else (lambda sequence, start_index, step: keep_mesh(start_index, step))
+    yield from evaluate_ranges(avatar, cache, [(name, first, stop)], settings, scan_fractions, keep,
+                               {name: tuple(extra_steps)}, progress, mesh)
+
+
+def evaluate_ranges(avatar: Avatar, cache: Cache, ranges, settings: EvaluationConfig,
+                    scan_fractions: ScanFractions | None = None,
+                    keep_mesh: Callable[[str, int, int], bool] | None = None, extra_steps: dict | None = None,
+                    progress=None, mesh: Mesh | None = None) -> Iterator[StepRecord]:
+    """Scores the rollouts of evaluation ranges [(sequence, first, stop), ...] (a split's, or
+    both splits'): starts every settings.every frames of each, all of them rolled out in one
+    call (one compilation, `start_bucket`), meshes and metrics only at the reported steps;
+    yields a StepRecord per start and step, range by range. scan_fractions enables the
+    volume change (over its vertices off head, hands and feet). keep_mesh(sequence,
+    start_index, step) says which meshes the records carry; extra_steps {sequence: steps}
+    are meshed (not scored) for the starts and steps it keeps. progress, a tqdm bar, advances
+    once per record. With a mesh of several devices the starts roll out split over them
+    (`sharded_rollouts`)."""
     config = avatar.config
-    starts = first + start_frames(stop - first, reads_before(config), settings.horizon, settings.every)
-    if len(starts) == 0:
+    keep_mesh = keep_mesh or (lambda sequence, start_index, step: False)
+    extra_steps = extra_steps or {}
+    plans, inputs = [], []
+    for name, first, stop in ranges:
+        starts = first + start_frames(stop - first, reads_before(config), settings.horizon, settings.every)
+        if len(starts) == 0:
+            continue
+        arrays = cache.arrays(name)
+        histories = fitted_histories(avatar, arrays, starts, settings) if config.uses_latents else None
+        inputs.append(rollout_inputs(arrays["poses"], None if config.uses_latents else arrays["heights"], starts,
+                                     config, settings.horizon, histories))
+        extras = [tuple(t for t in extra_steps.get(name, ()) if t not in settings.steps and keep_mesh(name, s, t))
+                  for s in range(len(starts))]
+        plans.append((name, [int(t) for t in starts], histories, extras))
+    if not plans:
         return
-    histories = fitted_histories(avatar, arrays, starts, settings) if config.uses_latents else None
-    inputs = rollout_inputs(arrays["poses"], None if config.uses_latents else arrays["heights"], starts, config,
-                            settings.horizon, histories)
     # Committed where meshing reads it, as a restored checkpoint is: jit keys its executables
     # on whether arguments are committed, so a trained avatar and the untrained one of the
     # same configuration then share every compiled rollout, SDF and inside test.
     avatar = jax.device_put(avatar, jax.devices()[0] if mesh is None else mesh.devices.flat[0])
-    keep_mesh = keep_mesh or (lambda start_index, step: False)
-    extras = [[t for t in extra_steps if t not in settings.steps and keep_mesh(s, t)] for s in range(len(starts))]
-    steps = steps_to_compute(config, settings, scan_fractions is not None, sum(extras, []))
-    result = sharded_rollouts(avatar, inputs, mesh, settings.warm_bracket, steps)
+    steps = steps_to_compute(config, settings, scan_fractions is not None,
+                             [t for plan in plans for extras in plan[3] for t in extras])
+    result = sharded_rollouts(avatar, jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *inputs), mesh,
+                              settings.warm_bracket, steps)
     distances = None
     if config.uses_latents:
         # How far each predicted embedding lies from the training mean (RMS per component):
         # a collapse to the mean shape shows as a distance falling to zero.
         offsets_from_mean = np.asarray(result.heights - training_mean(avatar))
-        distances = np.sqrt(np.mean(offsets_from_mean.reshape(len(starts), settings.horizon, -1) ** 2, axis=-1))
+        distances = np.sqrt(np.mean(offsets_from_mean.reshape(*offsets_from_mean.shape[:2], -1) ** 2, axis=-1))
     keep = offsets = None
     if scan_fractions is not None:
         keep = scan_fractions.scored(np.asarray(avatar.context.extremity) < 0.5)
         offsets = jnp.asarray(scan_fractions.offsets, jnp.float32)
-    for s, start in enumerate(int(t) for t in starts):
-        if histories is not None:
-            yield _history_record(avatar, cache, name, s, start, histories[s, -1], settings)
-        fractions = {}
-        if scan_fractions is not None:
-            for step in settings.inside_steps:
-                centers = scan_fractions.centers(name, start + step - 1)
-                points = jnp.asarray(centers, jnp.float32)[:, None, :] + offsets[None]
-                flags = np.asarray(inside_test(avatar, frame_at(result, s, step, steps), points.reshape(-1, 3)))
-                fractions[step] = (flags.reshape(-1, len(offsets)).mean(axis=1),
-                                   scan_fractions(name, start + step - 1))
-        for step in sorted((*settings.steps, *extras[s])):
-            target = start + step - 1
-            surface = frame_mesh(avatar, frame_at(result, s, step, steps), settings)
-            distance = volume = None
-            if step in settings.steps:
-                distance = _scored_mesh(cache, name, target, surface)
-                if fractions and step in settings.volume_steps:
-                    (pred_a, scan_a), (pred_b, scan_b) = fractions[step - 1], fractions[step]
-                    volume = volume_change_mse(np.stack([scan_a, scan_b]), np.stack([pred_a, pred_b]), keep)
-            if progress is not None:
-                progress.update(1)
-            yield StepRecord(name, s, start, step, target, distance, volume, surface if keep_mesh(s, step) else None,
-                             surface.queries, surface.dense_queries,
-                             None if distances is None else float(distances[s, step - 1]))
+    row = 0
+    for name, starts, histories, extras in plans:
+        for s, start in enumerate(starts):
+            yield from _start_records(avatar, cache, name, s, start, row, result, steps, settings, scan_fractions,
+                                      keep, offsets, extras[s], keep_mesh, progress,
+                                      None if histories is None else histories[s, -1],
+                                      None if distances is None else distances[row])
+            row += 1
+
+
+def _start_records(avatar: Avatar, cache: Cache, name: str, s: int, start: int, row: int, result: Rollout,
+                   steps, settings: EvaluationConfig, scan_fractions, keep, offsets, extras, keep_mesh, progress,
+                   history, distances) -> Iterator[StepRecord]:
+    """The records of start index s (first predicted frame `start`) of sequence `name`, row
+    `row` of the rollout `result` (made for `steps`): as `evaluate_ranges` yields them."""
+    if history is not None:
+        yield _history_record(avatar, cache, name, s, start, history, settings)
+    fractions = {}
+    if scan_fractions is not None:
+        for step in settings.inside_steps:
+            centers = scan_fractions.centers(name, start + step - 1)
+            points = jnp.asarray(centers, jnp.float32)[:, None, :] + offsets[None]
+            flags = np.asarray(inside_test(avatar, frame_at(result, row, step, steps), points.reshape(-1, 3)))
+            fractions[step] = (flags.reshape(-1, len(offsets)).mean(axis=1), scan_fractions(name, start + step - 1))
+    for step in sorted((*settings.steps, *extras)):
+        target = start + step - 1
+        surface = frame_mesh(avatar, frame_at(result, row, step, steps), settings)
+        distance = volume = None
+        if step in settings.steps:
+            distance = _scored_mesh(cache, name, target, surface)
+            if fractions and step in settings.volume_steps:
+                (pred_a, scan_a), (pred_b, scan_b) = fractions[step - 1], fractions[step]
+                volume = volume_change_mse(np.stack([scan_a, scan_b]), np.stack([pred_a, pred_b]), keep)
+        if progress is not None:
+            progress.update(1)
+        yield StepRecord(name, s, start, step, target, distance, volume,
+                         surface if keep_mesh(name, s, step) else None, surface.queries, surface.dense_queries,
+                         None if distances is None else float(distances[step - 1]))
 
 
 def _scored_mesh(cache: Cache, name: str, frame: int, surface: MeshResult) -> float:
@@ -410,7 +445,7 @@ def untrained_config(kind: str, config: ExperimentConfig) -> ExperimentConfig:
 
 
 def count_records(cache: Cache, split: str, config: ModelConfig, settings: EvaluationConfig) -> int:
-    """How many reported (start, step) records `evaluate_sequence` yields over a split."""
+    """How many reported (start, step) records `evaluate_ranges` yields over a split."""
     return sum(len(start_frames(b - a, reads_before(config), settings.horizon, settings.every)) * len(settings.steps)
                for _, a, b in cache.split(split))
 

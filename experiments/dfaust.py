@@ -61,7 +61,7 @@ from autoavatar_jax.evaluate import (
     UNTRAINED,
     ScanFractions,
     count_records,
-    evaluate_sequence,
+    evaluate_ranges,
     summarise,
     training_frames_mm,
     untrained_config,
@@ -453,24 +453,26 @@ def _evaluate_avatar(cache: Cache, out: Path, row: str, avatar, evaluation, scan
     mesh = data_mesh(devices)
     gif_name = _gif_sequence(cache)
     every_step = tuple(range(1, evaluation.horizon + 1))
-    scores, meshes = {}, []
-    for split in report.SETS:
-        started = time.perf_counter()
-        total = count_records(cache, split, avatar.config, evaluation)
-        records = []
-        with tqdm(total=total, desc=f"{row} {split}", unit="mesh", disable=not show) as bar:
-            for name, first, stop in cache.split(split):
-                extra = every_step if keep_meshes and (split, name) == ("extrapolation", gif_name) else ()
-                if extra:
-                    bar.total += len(extra) - len(evaluation.steps)
-                for record in evaluate_sequence(avatar, cache, name, first, stop, evaluation, scan_fractions,
-                                                keep_mesh=lambda start_index, step: keep_meshes and start_index == 0,
-                                                extra_steps=extra, progress=bar, mesh=mesh):
-                    records.append(record)
-                    if record.mesh is not None:
-                        meshes.append(report.MeshRecord(split, name, record.start, record.step,
-                                                        record.mesh.vertices, record.mesh.faces))
-        scores[split] = {**summarise(records, evaluation), "seconds": round(time.perf_counter() - started, 1)}
+    ranges = {split: cache.split(split) for split in report.SETS}
+    total = sum(count_records(cache, split, avatar.config, evaluation) for split in report.SETS)
+    if keep_meshes:
+        total += len(every_step) - len(evaluation.steps)
+    records = {split: [] for split in report.SETS}
+    meshes = []
+    with tqdm(total=total, desc=row, unit="mesh", disable=not show) as bar:
+        # Both sets' starts in one rollout: one compilation, no padding between sequences.
+        for record in evaluate_ranges(avatar, cache, [r for split in report.SETS for r in ranges[split]],
+                                      evaluation, scan_fractions,
+                                      keep_mesh=lambda name, start_index, step: keep_meshes and start_index == 0,
+                                      extra_steps={gif_name: every_step} if keep_meshes else {},
+                                      progress=bar, mesh=mesh):
+            split = next(split for split in report.SETS for name, first, stop in ranges[split]
+                         if name == record.sequence and first <= record.start < stop)
+            records[split].append(record)
+            if record.mesh is not None:
+                meshes.append(report.MeshRecord(split, record.sequence, record.start, record.step,
+                                                record.mesh.vertices, record.mesh.faces))
+    scores = {split: summarise(records[split], evaluation) for split in report.SETS}
     if avatar.config.uses_latents:
         # What the fitted histories are held to: the training frames' own reconstruction.
         reference = training_frames_mm(avatar, cache, evaluation)

@@ -110,27 +110,28 @@ def test_rollout_reads_ground_truth_then_its_own_predictions(live_avatar):
     np.testing.assert_allclose(jit_once(avatar.encode)(frame_at(result, 1, 2)), predicted[1, 1], atol=5e-5)
 
 
-def test_starts_pad_to_a_few_sizes_that_share_one_compiled_rollout(live_avatar, monkeypatch):
-    assert [start_bucket(n) for n in (1, 2, 3, 4, 5, 9, 16, 17, 40)] == [2, 2, 4, 4, 8, 16, 16, 16, 16]
-    assert start_bucket(1, devices=2) == 2 and start_bucket(5, devices=3) == 9
+def test_starts_roll_out_in_equal_chunks_each_start_its_own(live_avatar, monkeypatch):
+    assert [start_bucket(n) for n in (1, 2, 3, 13, 16, 17, 40)] == [1, 2, 3, 13, 16, 9, 14]
+    assert start_bucket(1, devices=2) == 2 and start_bucket(5, devices=3) == 6
     avatar, n = live_avatar, live_avatar.context.body.num_vertices
     rng = np.random.default_rng(4)
     poses = (0.1 * rng.standard_normal((10, 75))).astype(np.float32)
     heights = (0.005 + 0.002 * rng.standard_normal((10, n))).astype(np.float32)
     three, four = (rollout_inputs(poses, heights, np.arange(3, 3 + s), avatar.config, 1) for s in (3, 4))
-    before = rollouts._cache_size()
-    padded_three, padded_four = sharded_rollouts(avatar, three), sharded_rollouts(avatar, four)
-    assert rollouts._cache_size() == before + 1
-    assert padded_three.heights.shape == (3, 1, n) and padded_four.heights.shape == (4, 1, n)
-    # Past the chunk size the starts roll out in chunks, each start's rollout its own: the same
-    # frames to float32 rounding, and re-encoded heights that two capped solves to the 1e-5 m
-    # tolerance, in differently fused programs, give to 0.05 mm.
+    whole_three, whole_four = sharded_rollouts(avatar, three), sharded_rollouts(avatar, four)
+    assert whole_three.heights.shape == (3, 1, n) and whole_four.heights.shape == (4, 1, n)
+    # Past the chunk size the starts roll out in equal chunks (three in two of two, the last
+    # padded), one compilation, each start's rollout its own: the same frames to float32
+    # rounding, and re-encoded heights that two capped solves to the 1e-5 m tolerance, in
+    # differently fused programs, give to 0.05 mm.
     monkeypatch.setattr(evaluate, "ROLLOUT_CHUNK", 2)
+    before = rollouts._cache_size()
     chunked = sharded_rollouts(avatar, three)
-    for got, expected in zip(jax.tree_util.tree_leaves(chunked.frames), jax.tree_util.tree_leaves(padded_four.frames)):
+    assert rollouts._cache_size() == before + 1
+    for got, expected in zip(jax.tree_util.tree_leaves(chunked.frames), jax.tree_util.tree_leaves(whole_four.frames)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected)[:3], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(chunked.heights), np.asarray(padded_four.heights[:3]), atol=5e-5)
-    np.testing.assert_allclose(np.asarray(padded_three.heights), np.asarray(padded_four.heights[:3]), atol=5e-5)
+    np.testing.assert_allclose(np.asarray(chunked.heights), np.asarray(whole_four.heights[:3]), atol=5e-5)
+    np.testing.assert_allclose(np.asarray(whole_three.heights), np.asarray(whole_four.heights[:3]), atol=5e-5)
 
 
 def test_warm_bracketed_encoding_equals_the_full_bracket_on_the_body_prior(small_body):

@@ -311,6 +311,22 @@ def test_a_pose_evaluation_computes_only_the_steps_it_reads(moved_pose, monkeypa
     expected = scan_to_prediction_mm(cache.scan("one_leg_jump", 5)[0], surface.vertices, surface.faces)
     assert records[0].distance_mm == pytest.approx(expected, rel=1e-4)
 
+    # Several ranges roll out in one call, their records range by range as each alone gives
+    # them; the meshes kept and the extra steps are per sequence.
+    asked.clear()
+    ranges = [("one_leg_jump", 0, 12), ("jumping_jacks", 2, 14)]
+    together = list(evaluate.evaluate_ranges(avatar, cache, ranges, settings,
+                                             keep_mesh=lambda name, s, step: name == "jumping_jacks" and s == 1,
+                                             extra_steps={"jumping_jacks": (1,)}))
+    assert asked == [None]  # steps 1 and 2: every step of the horizon
+    assert [(r.sequence, r.start, r.step) for r in together] == [
+        ("one_leg_jump", 4, 2), ("one_leg_jump", 8, 2), ("jumping_jacks", 6, 2), ("jumping_jacks", 10, 1),
+        ("jumping_jacks", 10, 2)]
+    assert [r.mesh is not None for r in together] == [False, False, False, True, True]
+    alone = records + list(evaluate.evaluate_sequence(avatar, cache, "jumping_jacks", 2, 14, settings))
+    np.testing.assert_allclose([r.distance_mm for r in together if r.step == 2], [r.distance_mm for r in alone],
+                               rtol=1e-4)
+
 
 def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):
     out = tiny_experiment
@@ -320,7 +336,7 @@ def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_a
         raise AssertionError("a finished stage ran again")
 
     monkeypatch.setattr(dfaust, "train", refuse)
-    monkeypatch.setattr(dfaust, "evaluate_sequence", refuse)
+    monkeypatch.setattr(dfaust, "evaluate_ranges", refuse)
     assert dfaust.main(["--data-root", str(tiny_subject), "--out", str(out), *experiment_args, "--serial"]) == 0
     printed = capsys.readouterr().out
     # Two trained methods, and the untrained body and hold.
