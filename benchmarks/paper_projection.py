@@ -8,11 +8,11 @@ python benchmarks/paper_projection.py --cache CACHE [--run RUN] [--method ours] 
 Meant for a GPU (the paper trains on one), and runs anywhere. The steps are timed as
 `benchmarks/train_step.py` times them. The evaluation start is the paper's protocol for one
 start: the 30-step rollout, one mesh at --mesh-resolution and the inside test at the cube
-points around every vertex of the posed body. With --run the start uses that trained avatar;
-without it, a freshly initialised one of the preset, whose re-encoding may find no crossing
-and so stop its root finds early (the time is then a lower bound; the JSON says which).
-The size flags exist to try the script on a small machine first; --cpu-workarounds on times a
-GPU with `autoavatar_jax.cpu`'s gradients (off there by default).
+points around the posed body's vertices that the volume change scores. With --run the start
+uses that trained avatar; without it, a freshly initialised one of the preset, whose
+re-encoding may find no crossing and so stop its root finds early (the time is then a lower
+bound; the JSON says which). The size flags exist to try the script on a small machine first;
+--cpu-workarounds on times a GPU with `autoavatar_jax.cpu`'s gradients (off there by default).
 """
 
 from __future__ import annotations
@@ -88,7 +88,8 @@ def main():
     frame = evaluate.frame_at(result, 0, 8)
     mesh, mesh_first, mesh_seconds = _timed(lambda: evaluate.frame_mesh(avatar, frame, settings), 2)
     offsets = jnp.asarray(cube_offsets(settings.seed, settings.cube_points, settings.cube_size), jnp.float32)
-    points = (frame.vertices[:, None, :] + offsets[None]).reshape(-1, 3)
+    scored = evaluate.volume_change_vertices(avatar.context.body)
+    points = (frame.vertices[scored][:, None, :] + offsets[None]).reshape(-1, 3)
     _, inside_first, inside_seconds = _timed(lambda: evaluate.inside_test(avatar, frame, points), 2)
     # A start meshes and scores every reported step and tests the inside of the frames around them.
     start_seconds = (rollout_seconds + len(settings.steps) * mesh_seconds
