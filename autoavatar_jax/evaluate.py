@@ -112,8 +112,8 @@ def start_bucket(count: int, devices: int = 1) -> int:
     """How many starts the rollout of `count` starts is compiled for: all of them up to
     ROLLOUT_CHUNK, beyond it the size of the fewest equal chunks of at most that many, made
     a multiple of `devices`. The evaluation rolls out all its starts in one call
-    (`evaluate_ranges`), so this is one compilation per method and at most devices - 1 + the
-    chunks' rounding of padded starts."""
+    (`evaluate_ranges`): one compilation per method, and padded starts only where equal
+    chunks or the devices ask for them."""
     if count < 1:
         raise ValueError(f"a rollout needs at least one start, got {count}")
     chunks = -(-count // ROLLOUT_CHUNK)
