@@ -16,6 +16,7 @@ as the trained models are, so a trained row below them shows what training added
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 from collections.abc import Callable, Iterator
@@ -224,7 +225,8 @@ class ScanFractions:
         if (name, t) not in self._memo:
             vertices, faces = self.cache.scan(name, t)
             inside = lambda points: scan_inside(vertices, faces, points)  # noqa: E731
-            self._memo[name, t] = inside_fractions(inside, self.centers(name, t), self.offsets)
+            # Evaluation threads may both compute a frame; they store the same fractions.
+            self._memo.setdefault((name, t), inside_fractions(inside, self.centers(name, t), self.offsets))
         return self._memo[name, t]
 
 
@@ -278,7 +280,7 @@ def evaluate_sequence(avatar: Avatar, cache: Cache, name: str, first: int, stop:
 def evaluate_ranges(avatar: Avatar, cache: Cache, ranges, settings: EvaluationConfig,
                     scan_fractions: ScanFractions | None = None,
                     keep_mesh: Callable[[str, int, int], bool] | None = None, extra_steps: dict | None = None,
-                    progress=None, mesh: Mesh | None = None) -> Iterator[StepRecord]:
+                    progress=None, mesh: Mesh | None = None, workers: int = 1) -> Iterator[StepRecord]:
     """Scores the rollouts of evaluation ranges [(sequence, first, stop), ...] (a split's, or
     both splits'): starts every settings.every frames of each, all of them rolled out in one
     call (one compilation, `start_bucket`), meshes and metrics only at the reported steps;
@@ -287,7 +289,9 @@ def evaluate_ranges(avatar: Avatar, cache: Cache, ranges, settings: EvaluationCo
     start_index, step) says which meshes the records carry; extra_steps {sequence: steps}
     are meshed (not scored) for the starts and steps it keeps. progress, a tqdm bar, advances
     once per record. With a mesh of several devices the starts roll out split over them
-    (`sharded_rollouts`)."""
+    (`sharded_rollouts`). workers > 1 meshes and scores that many starts at a time, on
+    threads (meshing's host work and its SDF calls then overlap; each start's records come
+    whole, in the same order): for a machine the evaluation has to itself."""
     config = avatar.config
     keep_mesh = keep_mesh or (lambda sequence, start_index, step: False)
     extra_steps = extra_steps or {}
@@ -323,18 +327,37 @@ def evaluate_ranges(avatar: Avatar, cache: Cache, ranges, settings: EvaluationCo
     if scan_fractions is not None:
         keep = scan_fractions.scored(np.asarray(avatar.context.extremity) < 0.5)
         offsets = jnp.asarray(scan_fractions.offsets, jnp.float32)
-    row = 0
+    tasks = []
     for name, starts, histories, extras in plans:
         for s, start in enumerate(starts):
-            yield from _start_records(avatar, cache, name, s, start, row, result, steps, settings, scan_fractions,
-                                      keep, offsets, extras[s], keep_mesh, progress,
-                                      None if histories is None else histories[s, -1],
-                                      None if distances is None else distances[row])
-            row += 1
+            tasks.append(functools.partial(
+                _start_records, avatar, cache, name, s, start, len(tasks), result, steps, settings, scan_fractions,
+                keep, offsets, extras[s], keep_mesh, None if histories is None else histories[s, -1],
+                None if distances is None else distances[len(tasks)]))
+    for records in _run_in_order(tasks, workers):
+        for record in records:
+            if progress is not None:
+                progress.update(1)
+            yield record
+
+
+def _run_in_order(tasks, workers: int) -> Iterator:
+    """The tasks' generators (callables returning iterators), one after the other; with
+    workers > 1 the tasks after the first run on that many threads, each task's output
+    gathered whole, in order. The first runs alone, so that what it compiles the others
+    find compiled."""
+    if workers < 1:
+        raise ValueError(f"workers must be a positive number of threads, got {workers}")
+    if workers == 1 or len(tasks) < 2:
+        yield from (task() for task in tasks)
+        return
+    yield list(tasks[0]())
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        yield from pool.map(lambda task: list(task()), tasks[1:])
 
 
 def _start_records(avatar: Avatar, cache: Cache, name: str, s: int, start: int, row: int, result: Rollout,
-                   steps, settings: EvaluationConfig, scan_fractions, keep, offsets, extras, keep_mesh, progress,
+                   steps, settings: EvaluationConfig, scan_fractions, keep, offsets, extras, keep_mesh,
                    history, distances) -> Iterator[StepRecord]:
     """The records of start index s (first predicted frame `start`) of sequence `name`, row
     `row` of the rollout `result` (made for `steps`): as `evaluate_ranges` yields them."""
@@ -356,8 +379,6 @@ def _start_records(avatar: Avatar, cache: Cache, name: str, s: int, start: int, 
             if fractions and step in settings.volume_steps:
                 (pred_a, scan_a), (pred_b, scan_b) = fractions[step - 1], fractions[step]
                 volume = volume_change_mse(np.stack([scan_a, scan_b]), np.stack([pred_a, pred_b]), keep)
-        if progress is not None:
-            progress.update(1)
         yield StepRecord(name, s, start, step, target, distance, volume,
                          surface if keep_mesh(name, s, step) else None, surface.queries, surface.dense_queries,
                          None if distances is None else float(distances[step - 1]))

@@ -80,6 +80,9 @@ DEFAULT_METHODS = ("ours", "pose_dpose", "pose")
 # `--methods table1`: every method of the paper's Table 1.
 TABLE_1_METHODS = ("ours", "l_embed", "g_embed", "pose_dpose", "pose_tcn", "pose")
 NUM_STAGES = 5
+# Starts an evaluation scores at a time when no training runs beside it: on 2 cores, 8
+# meshes take 9.1 s one after the other and 6.4 s two at a time (docs/experiments.md).
+ALONE_WORKERS = 2
 RECORD = "experiment.json"
 
 
@@ -336,24 +339,26 @@ def _run_owned(args, out: Path, methods: list[str], subject: str, config: Experi
         _say(f"      {int(state.step)} steps, {int(state.nonfinite)} non-finite skipped")
         timed(f"training {method}", started)
 
-    def evaluate_row(row: str) -> None:
+    def evaluate_row(row: str, alone: bool) -> None:
         path = out / "eval" / f"{row}.json"
         if path.exists():
             _say(f"[4/{NUM_STAGES}] evaluating {row}: done before, {path}")
             return
         started = time.perf_counter()
         _say(f"[4/{NUM_STAGES}] evaluating {row}" + (" (untrained)" if row in UNTRAINED else ""))
+        # With no training beside it, an evaluation scores two starts at a time.
+        workers = ALONE_WORKERS if alone else 1
         if row in UNTRAINED:
-            _evaluate_untrained(cache, out, config, row, scan_fractions, show, args.devices)
+            _evaluate_untrained(cache, out, config, row, scan_fractions, show, args.devices, workers)
         else:
-            _evaluate_method(cache, out, config.with_method(row), scan_fractions, show, args.devices)
+            _evaluate_method(cache, out, config.with_method(row), scan_fractions, show, args.devices, workers)
         timed(f"evaluation {row}", started)
 
     if args.serial:
         for method in methods:
             train_method(method)
         for row in (*UNTRAINED, *methods):
-            evaluate_row(row)
+            evaluate_row(row, alone=True)
     else:
         train_beside_evaluation(methods, train_method, evaluate_row)
 
@@ -385,9 +390,10 @@ def _say(line: str) -> None:
 
 def train_beside_evaluation(methods, train_method, evaluate_row) -> None:
     """Trains `methods` in order in a thread of their own while this one evaluates the
-    untrained rows and then each method as soon as its training is done. Neither stage alone
-    keeps every core busy (XLA compiles on one, meshing and scoring run numpy and trimesh on
-    one), so side by side they finish sooner, with the same results: every computation is the
+    untrained rows and then each method as soon as its training is done, evaluate_row(row,
+    alone) told whether the trainings are all done when it starts. Neither stage alone
+    keeps every core busy all the time (meshing and scoring run numpy and trimesh on one), so
+    side by side they finish sooner, with the same results: every computation is the
     one it is run alone. A training's error is raised here, where its evaluation waits for it;
     an evaluation's ends the run, leaving the training thread's run to --resume."""
     trained = {method: Future() for method in methods}
@@ -403,11 +409,12 @@ def train_beside_evaluation(methods, train_method, evaluate_row) -> None:
             trained[method].set_result(None)
 
     threading.Thread(target=train_all, name="training", daemon=True).start()
+    alone = lambda: all(future.done() for future in trained.values())  # noqa: E731
     for row in UNTRAINED:
-        evaluate_row(row)
+        evaluate_row(row, alone())
     for method in methods:
         trained[method].result()
-        evaluate_row(method)
+        evaluate_row(method, alone())
 
 
 def _needs_training(run_dir: Path, config: ExperimentConfig, resume: bool) -> bool:
@@ -426,7 +433,7 @@ def _needs_training(run_dir: Path, config: ExperimentConfig, resume: bool) -> bo
 
 
 def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fractions, show: bool,
-                     devices: int | None = None) -> None:
+                     devices: int | None = None, workers: int = 1) -> None:
     """Scores one trained method on both sets (`_evaluate_avatar`)."""
     run_dir = out / "train" / config.model.method
     avatar, trained = load_run(run_dir, cache)
@@ -435,21 +442,24 @@ def _evaluate_method(cache: Cache, out: Path, config: ExperimentConfig, scan_fra
     if differences:
         raise ValueError(f"{run_dir} was trained with another configuration than this experiment's "
                          f"({'; '.join(differences)}); pass --force to start over")
-    _evaluate_avatar(cache, out, config.model.method, avatar, config.evaluation, scan_fractions, show, devices)
+    _evaluate_avatar(cache, out, config.model.method, avatar, config.evaluation, scan_fractions, show, devices,
+                     workers=workers)
 
 
 def _evaluate_untrained(cache: Cache, out: Path, config: ExperimentConfig, kind: str, scan_fractions, show: bool,
-                        devices: int | None = None) -> None:
+                        devices: int | None = None, workers: int = 1) -> None:
     """Scores an untrained row (`evaluate.UNTRAINED`) on both sets, keeping no meshes."""
     avatar = untrained_avatar(cache, untrained_config(kind, config))
-    _evaluate_avatar(cache, out, kind, avatar, config.evaluation, scan_fractions, show, devices, keep_meshes=False)
+    _evaluate_avatar(cache, out, kind, avatar, config.evaluation, scan_fractions, show, devices, keep_meshes=False,
+                     workers=workers)
 
 
 def _evaluate_avatar(cache: Cache, out: Path, row: str, avatar, evaluation, scan_fractions, show: bool,
-                     devices: int | None = None, keep_meshes: bool = True) -> None:
-    """Scores an avatar on both sets; writes eval/<row>.json and, with keep_meshes, the meshes
-    of the renders: the first start of every sequence at the reported steps, and every step
-    of the first extrapolation start (the GIF), all from the evaluation's own rollouts."""
+                     devices: int | None = None, keep_meshes: bool = True, workers: int = 1) -> None:
+    """Scores an avatar on both sets, `workers` starts at a time (`evaluate_ranges`); writes
+    eval/<row>.json and, with keep_meshes, the meshes of the renders: the first start of
+    every sequence at the reported steps, and every step of the first extrapolation start
+    (the GIF), all from the evaluation's own rollouts."""
     mesh = data_mesh(devices)
     gif_name = _gif_sequence(cache)
     every_step = tuple(range(1, evaluation.horizon + 1))
@@ -465,7 +475,7 @@ def _evaluate_avatar(cache: Cache, out: Path, row: str, avatar, evaluation, scan
                                       evaluation, scan_fractions,
                                       keep_mesh=lambda name, start_index, step: keep_meshes and start_index == 0,
                                       extra_steps={gif_name: every_step} if keep_meshes else {},
-                                      progress=bar, mesh=mesh):
+                                      progress=bar, mesh=mesh, workers=workers):
             split = next(split for split in report.SETS for name, first, stop in ranges[split]
                          if name == record.sequence and first <= record.start < stop)
             records[split].append(record)

@@ -326,6 +326,12 @@ def test_a_pose_evaluation_computes_only_the_steps_it_reads(moved_pose, monkeypa
     alone = records + list(evaluate.evaluate_sequence(avatar, cache, "jumping_jacks", 2, 14, settings))
     np.testing.assert_allclose([r.distance_mm for r in together if r.step == 2], [r.distance_mm for r in alone],
                                rtol=1e-4)
+    # Two starts at a time on threads: the same records in the same order.
+    threaded = list(evaluate.evaluate_ranges(avatar, cache, ranges, settings,
+                                             keep_mesh=lambda name, s, step: name == "jumping_jacks" and s == 1,
+                                             extra_steps={"jumping_jacks": (1,)}, workers=2))
+    assert [(r.sequence, r.start, r.step, r.distance_mm, r.mesh is None) for r in threaded] == [
+        (r.sequence, r.start, r.step, r.distance_mm, r.mesh is None) for r in together]
 
 
 def test_rerun_skips_finished_stages(tiny_experiment, tiny_subject, experiment_args, capsys, monkeypatch):
@@ -525,16 +531,18 @@ def test_the_devices_reach_the_training(tiny_experiment, tiny_subject, experimen
 
 def test_evaluations_run_beside_the_trainings_each_after_its_own():
     """The untrained rows are scored while the first method trains (its training waits for
-    them here, which one stage at a time could not), and each method once it is trained."""
-    events, hold_scored = [], threading.Event()
+    them here, which one stage at a time could not), and each method once it is trained; the
+    last one alone, with the trainings done (it may then score starts two at a time)."""
+    events, hold_scored, alone = [], threading.Event(), {}
 
     def train_method(method):
         if method == "ours":
             assert hold_scored.wait(timeout=60), "the untrained rows were not scored beside the training"
         events.append(("train", method))
 
-    def evaluate_row(row):
+    def evaluate_row(row, evaluated_alone):
         events.append(("evaluate", row))
+        alone[row] = evaluated_alone
         if row == "hold":
             hold_scored.set()
 
@@ -543,6 +551,7 @@ def test_evaluations_run_beside_the_trainings_each_after_its_own():
                                     + [("train", m) for m in ("ours", "pose")])
     for method in ("ours", "pose"):
         assert events.index(("train", method)) < events.index(("evaluate", method))
+    assert not alone["body"] and not alone["hold"] and alone["pose"]
 
 
 def test_a_training_error_beside_the_evaluations_is_raised_and_nothing_after_it_runs():
@@ -554,7 +563,8 @@ def test_a_training_error_beside_the_evaluations_is_raised_and_nothing_after_it_
         trained.append(method)
 
     with pytest.raises(RuntimeError, match="pose_dpose diverged"):
-        dfaust.train_beside_evaluation(["ours", "pose_dpose", "pose"], train_method, evaluated.append)
+        dfaust.train_beside_evaluation(["ours", "pose_dpose", "pose"], train_method,
+                                       lambda row, alone: evaluated.append(row))
     assert trained == ["ours"] and evaluated == ["body", "hold", "ours"]
 
 
