@@ -179,6 +179,14 @@ def dense_mesh(sdf, sdf_args, grid: GridSpec, chunk: int = 32768, level: float =
     return _extract(values, grid, level, ids.size)
 
 
+def _distinct(ids: np.ndarray, size: int) -> np.ndarray:
+    """The distinct flat grid indices among ids (any shape), sorted: np.unique's result, from
+    a mask over the grid's `size` points rather than a sort."""
+    mask = np.zeros(size, bool)
+    mask[ids.reshape(-1)] = True
+    return np.flatnonzero(mask)
+
+
 def _upsample_fill(values: np.ndarray, known: np.ndarray) -> None:
     """Fills, in place, the points of a level's grid that were not evaluated.
 
@@ -193,24 +201,38 @@ def _upsample_fill(values: np.ndarray, known: np.ndarray) -> None:
     values[~known] = upsampled[~known]
 
 
-# The 26 neighbours of a grid point, in grid units, and their distances.
+# The 26 neighbours of a grid point, in grid units, in three classes by their distance in
+# voxels: the 6 across a face (1), the 12 across an edge (sqrt 2), the 8 across a corner (sqrt 3).
 _NEIGHBOURS = np.array([o for o in itertools.product((-1, 0, 1), repeat=3) if any(o)], np.int64)
-_NEIGHBOUR_DISTANCES = np.linalg.norm(_NEIGHBOURS, axis=1)
+_NEIGHBOUR_CLASSES = tuple((_NEIGHBOURS[np.abs(_NEIGHBOURS).sum(axis=1) == n], np.sqrt(n)) for n in (1, 2, 3))
+
+
+def _has_neighbour(mask: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(X,Y,Z) bool: whether some grid point at one of offsets (K,3) from each point is set
+    in mask (X,Y,Z); points off the grid are not. One shifted view of the mask per offset."""
+    padded = np.pad(mask, 1)
+    found = np.zeros_like(mask)
+    for offset in offsets:
+        found |= padded[tuple(slice(1 + o, 1 + o + n) for o, n in zip(offset, mask.shape))]
+    return found
 
 
 def _signs_from_neighbours(ids, flat_values, flat_known, grid: GridSpec, level: float, lipschitz: float):
     """Which of the grid points ids (P,) have a sign proven by an evaluated neighbour among
     their 26 (|sdf - level| there above lipschitz times the distance between them), and that
-    sign: (P,) bool, (P,) float32 of +-1."""
-    shape = np.array(grid.shape)
-    points = np.stack(np.unravel_index(ids, grid.shape), axis=-1)[:, None, :] + _NEIGHBOURS  # (P,26,3)
-    on_grid = ((points >= 0) & (points < shape)).all(axis=-1)
-    neighbours = np.ravel_multi_index(tuple(np.clip(points, 0, shape - 1).transpose(2, 0, 1)), grid.shape)
-    offset = flat_values[neighbours] - level
-    proves = on_grid & flat_known[neighbours] & (np.abs(offset) > lipschitz * grid.voxel * _NEIGHBOUR_DISTANCES)
-    proven = proves.any(axis=1)
-    sign = np.sign(offset[np.arange(len(ids)), proves.argmax(axis=1)]).astype(np.float32)
-    return proven, sign
+    sign: (P,) bool, (P,) float32 of +-1. A point that neighbours prove both ways (an SDF
+    steeper than the bound) is not proven: it is evaluated. Shifted views of the whole grid's
+    proofs, per distance class and sign, instead of gathering 26 neighbours per point."""
+    offset = flat_values.reshape(grid.shape) - level
+    known = flat_known.reshape(grid.shape)
+    above, below = np.zeros(grid.shape, bool), np.zeros(grid.shape, bool)
+    for offsets, distance in _NEIGHBOUR_CLASSES:
+        # In float64, as the values' float32 offsets would round the bound.
+        bound = np.float64(lipschitz * grid.voxel * distance)
+        above |= _has_neighbour(known & (offset > bound), offsets)
+        below |= _has_neighbour(known & (offset < -bound), offsets)
+    above, below = above.reshape(-1)[ids], below.reshape(-1)[ids]
+    return above != below, np.where(above, 1.0, -1.0).astype(np.float32)
 
 
 def _evaluate_final_level(sdf, sdf_args, grid: GridSpec, ids, cell_corners, flat_values, flat_known, level: float,
@@ -234,7 +256,7 @@ def _evaluate_final_level(sdf, sdf_args, grid: GridSpec, ids, cell_corners, flat
         flat_known[evaluated] = True
     corner = flat_values[cell_corners] - level
     crossing = (corner < 0).any(axis=1) & (corner > 0).any(axis=1)
-    exact = np.unique(cell_corners[crossing])
+    exact = _distinct(cell_corners[crossing], flat_values.size)
     exact = exact[~flat_known[exact]]
     flat_values[exact] = _evaluate(sdf, sdf_args, grid, exact, chunk)
     flat_known[exact] = True
@@ -320,7 +342,7 @@ def mesh_sdf(
         flat_values[empty_corners[unknown]] = np.broadcast_to(
             (shared[~holds] + level)[:, None], empty_corners.shape)[unknown]
         cell_corners = ((active * child) @ strides)[:, None] + child_corners  # (A,8)
-        ids = np.unique(cell_corners)
+        ids = _distinct(cell_corners, flat_values.size)
         ids = ids[~flat_known[ids]]
         if child > 1:
             flat_values[ids] = _evaluate(sdf, sdf_args, grid, ids, chunk)

@@ -167,6 +167,38 @@ def test_underestimated_lipschitz_can_miss_a_feature_inside_one_coarse_cell():
     assert mesh_sdf(tripled_sphere_sdf, tiny, grid, lipschitz=1.0).faces.shape == (0, 3)
 
 
+def test_signs_from_neighbours_match_a_point_by_point_search():
+    """The final grid's sign proofs (`meshing._signs_from_neighbours`, shifted views of the
+    whole grid) against a loop over each point's 26 neighbours: a point is proven when an
+    evaluated neighbour's |value - level| exceeds the bound times their distance, and not
+    when neighbours prove both signs (an SDF steeper than the bound), which then asks for
+    its value."""
+    from autoavatar_jax import meshing
+
+    rng = np.random.default_rng(3)
+    shape, voxel, level, lipschitz = (6, 5, 4), 0.01, 0.002, 1.5
+    grid = GridSpec(np.zeros(3), voxel, shape)
+    values = rng.uniform(-0.06, 0.06, shape).astype(np.float32)
+    known = rng.random(shape) < 0.4
+    ids = np.flatnonzero(~known)
+    proven, sign = meshing._signs_from_neighbours(ids, values.reshape(-1), known.reshape(-1), grid, level, lipschitz)
+    conflicts = 0
+    for index, i in enumerate(ids):
+        point = np.array(np.unravel_index(i, shape))
+        signs = set()
+        for offset in np.array(np.meshgrid(*[(-1, 0, 1)] * 3, indexing="ij")).reshape(3, -1).T:
+            q = point + offset
+            if not offset.any() or (q < 0).any() or (q >= shape).any() or not known[tuple(q)]:
+                continue
+            if abs(values[tuple(q)] - level) > lipschitz * voxel * np.linalg.norm(offset):
+                signs.add(float(np.sign(values[tuple(q)] - level)))
+        assert proven[index] == (len(signs) == 1), (point, signs)
+        if len(signs) == 1:
+            assert sign[index] == signs.pop()
+        conflicts += len(signs) == 2
+    assert proven.any() and (~proven).any() and conflicts > 0
+
+
 def test_grid_for_box_covers_the_box_with_refinable_cells():
     lower, upper, margin = np.array([-0.3, -0.5, -0.1]), np.array([0.4, 0.6, 0.2]), 0.1
     grid = grid_for_box(lower, upper, 64, margin=margin, start_resolution=16)
