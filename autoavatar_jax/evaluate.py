@@ -327,13 +327,15 @@ def evaluate_ranges(avatar: Avatar, cache: Cache, ranges, settings: EvaluationCo
     if scan_fractions is not None:
         keep = scan_fractions.scored(np.asarray(avatar.context.extremity) < 0.5)
         offsets = jnp.asarray(scan_fractions.offsets, jnp.float32)
+    # One task per start, `row` its place in the rollout: ranges in order, their starts in order.
     tasks = []
     for name, starts, histories, extras in plans:
         for s, start in enumerate(starts):
+            row = len(tasks)
             tasks.append(functools.partial(
-                _start_records, avatar, cache, name, s, start, len(tasks), result, steps, settings, scan_fractions,
+                _start_records, avatar, cache, name, s, start, row, result, steps, settings, scan_fractions,
                 keep, offsets, extras[s], keep_mesh, None if histories is None else histories[s, -1],
-                None if distances is None else distances[len(tasks)]))
+                None if distances is None else distances[row]))
     for records in _run_in_order(tasks, workers):
         for record in records:
             if progress is not None:
