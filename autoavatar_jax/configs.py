@@ -83,8 +83,11 @@ class TrainConfig:
     frame are (surface, perturbed, uniform);
     perturbed points are surface points plus N(0, perturbation_sigma) noise, and perturbed and
     uniform points lie in the frame's box grown by box_margin (metres).
-    A checkpoint every checkpoint_every steps, a metrics line every log_every; `seed` seeds
-    the initialisation and the data stream."""
+    Each stage-2 rollout step re-encodes its prediction bracketing within +- warm_bracket
+    metres of the step before's heights first, as the evaluation does
+    (`EvaluationConfig.warm_bracket`); 0, the original's, brackets every line over the whole
+    height range. A checkpoint every checkpoint_every steps, a metrics line every log_every;
+    `seed` seeds the initialisation and the data stream."""
 
     stage1_steps: int = 90000
     stage2_steps: int = 7500
@@ -97,6 +100,7 @@ class TrainConfig:
     perturbation_sigma: float = 0.1
     box_margin: float = 0.1
     differentiable_rollout: bool = False
+    warm_bracket: float = 0.0
     checkpoint_every: int = 2500
     log_every: int = 50
     seed: int = 0
@@ -113,6 +117,8 @@ class TrainConfig:
         for name in ("rollout", "batch", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.warm_bracket >= 0.0:
+            raise ValueError(f"train.warm_bracket must be a non-negative distance in metres, got {self.warm_bracket}")
 
     @property
     def total_steps(self) -> int:
@@ -234,7 +240,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "train": dict(stage1_steps=750, stage2_steps=100, finetune_learning_rate=3e-5, rollout=4,
                       loss_weights=dict(surface=50.0, normal=1.0), perturbation_sigma=0.01,
                       stage1_points=(1024, 1024, 256),
-                      stage2_points=(512, 512, 256), checkpoint_every=25, log_every=10),
+                      stage2_points=(512, 512, 256), warm_bracket=0.005, checkpoint_every=25, log_every=10),
         "evaluation": dict(mesh_resolution=128, embedding_points=(512, 512, 256)),
     },
 }

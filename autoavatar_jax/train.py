@@ -60,10 +60,12 @@ def _frame_loss(avatar: Avatar, window, weights: LossWeights, frame, r):
                     window.surface_normals[r], window.perturbed_points[r], window.uniform_points[r], weights)
 
 
-def rollout_histories(avatar: Avatar, window, steps: int):
+def rollout_histories(avatar: Avatar, window, steps: int, warm_bracket: float = 0.0):
     """The height histories (R,T,N) that the R = steps rollout steps of a window read: the
     window's ground truth for step 0, then the rollout's own re-encoded predictions replacing
-    the oldest heights. Not differentiated (the paper's detached rollout)."""
+    the oldest heights, each re-encoding bracketed near the step before's heights first with
+    warm_bracket > 0 (metres, `TrainConfig.warm_bracket`). Not differentiated (the paper's
+    detached rollout)."""
     config = avatar.config
     history = window.heights[-config.history :]
     if not config.uses_heights or steps == 1:
@@ -71,7 +73,8 @@ def rollout_histories(avatar: Avatar, window, steps: int):
     # Detached at its inputs, not its output: a scan that reads differentiated parameters is
     # linearised while tracing even when its tangent is then dropped (docs/experiments.md, section 6).
     detached = dataclasses.replace(avatar, params=jax.lax.stop_gradient(avatar.params))
-    predicted = rollout(detached, window.poses[: config.pose_frames + steps - 2], history, keep_frames=False).heights
+    predicted = rollout(detached, window.poses[: config.pose_frames + steps - 2], history, keep_frames=False,
+                        warm_bracket=warm_bracket).heights
     heights = jnp.concatenate([history, predicted], axis=0)
     return jnp.stack([heights[r : r + config.history] for r in range(steps)])
 
@@ -93,14 +96,14 @@ def window_loss(params, context: BodyContext, window, model: ModelConfig, train:
     if train.differentiable_rollout:
         history = window.heights[-model.history :]
         losses, terms = rollout(avatar, window.poses, history, observe=loss_of, keep_frames=False,
-                                checkpoint=True).observed
+                                checkpoint=True, warm_bracket=train.warm_bracket).observed
         return losses.mean(), jax.tree_util.tree_map(jnp.mean, terms)
 
     def step_loss(heights, r):
         poses = jax.lax.dynamic_slice_in_dim(window.poses, r, model.pose_frames)
         return loss_of(avatar.frame(heights, poses), r)
 
-    histories = rollout_histories(avatar, window, steps)
+    histories = rollout_histories(avatar, window, steps, train.warm_bracket)
     if steps == 1:
         return step_loss(histories[0], 0)
     losses, terms = jax.vmap(step_loss)(histories, jnp.arange(steps))

@@ -3,7 +3,7 @@
 python benchmarks/train_step.py --cache CACHE [--presets quick,paper] [--methods ours,pose,...]
     [--stages 1,2] [--steps 3] [--sequences 2] [--uv 64] [--points 2000,2000,500]
     [--rollout-points 500,500,250] [--neighbours 20] [--decoder-hidden 128] [--no-body-prior]
-    [--default-allocator] [--cpu-workarounds on|off]
+    [--warm-bracket 0] [--default-allocator] [--cpu-workarounds on|off]
 
 The size flags override every preset's values, e.g. the paper's network at UV 64:
 `--presets paper --uv 64 --points 2000,2000,500 --neighbours 20 --decoder-hidden 128
@@ -93,6 +93,9 @@ def main():
     parser.add_argument("--neighbours", type=int, default=None)
     parser.add_argument("--decoder-hidden", type=int, default=None)
     parser.add_argument("--no-body-prior", action="store_true")
+    parser.add_argument("--warm-bracket", type=float, default=None,
+                        help="train.warm_bracket in metres; 0 re-encodes stage 2's rollouts with the full bracket "
+                             "(default: the preset's)")
     add_allocator_flag(parser)
     add_workarounds_flag(parser)
     args = parser.parse_args()
@@ -102,7 +105,8 @@ def main():
     if args.no_body_prior:
         model["additions"] = None
     overrides = dict(model=model,
-                     train=dict(stage1_points=counts(args.points), stage2_points=counts(args.rollout_points)))
+                     train=dict(stage1_points=counts(args.points), stage2_points=counts(args.rollout_points),
+                                warm_bracket=args.warm_bracket))
     results = []
     for preset in args.presets.split(","):
         for method in args.methods.split(","):
@@ -116,6 +120,7 @@ def main():
                          "uv_resolution": config.model.uv_resolution, "neighbours": config.model.neighbours,
                          "decoder_hidden": config.model.decoder_hidden,
                          "rollout": 1 if stage == 1 else config.train.rollout,
+                         "warm_bracket": config.train.warm_bracket,
                          **time_stage(config, stage, data, caches, args.steps)}
                 print(json.dumps(entry), flush=True)
                 results.append(entry)

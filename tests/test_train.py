@@ -415,6 +415,10 @@ def rollout_setup(data):
     return config, *committed(perturbed(untrained, 5, 1e-3), untrained, windows)
 
 
+# The quick preset's: the rollout tests' two-step losses bracket near the history's heights.
+WARM_BRACKET = 0.005
+
+
 # The two-step window's loss and its gradient, detached or differentiable (the static training
 # fields): one program each that both rollout tests call. The context and the window are
 # arguments, not constants folded into each program.
@@ -453,8 +457,8 @@ def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, 
     np.testing.assert_array_equal(histories[2, :2], histories[1, 1:])
     np.testing.assert_allclose(histories[2, 2], second, atol=5e-5)
     assert float(jnp.abs(histories[1, 2] - window.target_heights[0]).max()) > 1e-3
-    # The loss over the two-step window, both ways.
-    two_steps = with_train(config, rollout=2).train
+    # The loss over the two-step window, both ways, re-encoding near the history's heights first.
+    two_steps = with_train(config, rollout=2, warm_bracket=WARM_BRACKET).train
     (detached, _), (scanned, _) = (
         two_step_loss_and_gradient(params, context, windows[2], model, dataclasses.replace(two_steps, **how))
         for how in (dict(differentiable_rollout=False), dict(differentiable_rollout=True)))
@@ -462,15 +466,16 @@ def test_detached_rollout_matches_the_scan_and_encodes_its_own_prediction(data, 
 
 
 def test_differentiable_rollout_gradient_matches_finite_differences(data, rollout_setup):
-    """Through the re-encoding's root find (implicit gradients), the gradient of a two-step
-    rollout loss matches a central difference. The direction is the part of the gradient that
+    """Through the re-encoding's root find (implicit gradients; bracketed near the history's
+    heights first, whose loop is not differentiated), the gradient of a two-step rollout loss
+    matches a central difference. The direction is the part of the gradient that
     flows through step 1's re-encoded surface into step 2's history (differentiable minus
     detached), so the difference tells the two apart: the finite difference must side with the
     differentiable gradient. The parameters are the untrained ones: the body prior gives one
     smooth crossing per line, so the loss is smooth at the finite difference's scale (with
     random weights a line can switch between crossings within it)."""
     config, _, params, windows = rollout_setup
-    config = with_train(config, rollout=2, differentiable_rollout=True)
+    config = with_train(config, rollout=2, differentiable_rollout=True, warm_bracket=WARM_BRACKET)
     context, model, window = data.context, config.model, windows[2]
     detached_config = dataclasses.replace(config.train, differentiable_rollout=False)
     loss_and_gradient = lambda p, t: two_step_loss_and_gradient(p, context, window, model, t)  # noqa: E731
