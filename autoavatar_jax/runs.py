@@ -356,15 +356,16 @@ def load_run(run_dir, cache=None, finished: bool = True) -> tuple[Avatar, Experi
     if finished and int(state.step) != config.train.total_steps:
         raise ValueError(f"{run.path} holds no finished training: its newest checkpoint that restores is at step "
                          f"{int(state.step)} of {config.train.total_steps}; continue it with --resume")
-    return Avatar(state.params, context, config.model), config
+    return Avatar(state.params, context, config.model).with_zero_decoder_known(), config
 
 
 def untrained_avatar(cache, config: ExperimentConfig) -> Avatar:
     """The Avatar a training run of `config` starts from (`init_state`, seeded by
-    config.train.seed) on cache's body (a `Cache` or its directory)."""
+    config.train.seed) on cache's body (a `Cache` or its directory); on the body prior its
+    decoder's output is zero, which its `sdf` skips (`Avatar.with_zero_decoder_known`)."""
     cache = cache if isinstance(cache, Cache) else Cache(cache)
     context = cache.context(config.model)
-    return Avatar(init_state(config, context).params, context, config.model)
+    return Avatar(init_state(config, context).params, context, config.model).with_zero_decoder_known()
 
 
 class MetricsLog:

@@ -3,6 +3,7 @@
 python benchmarks/evaluation_cost.py --run RUN [--cache CACHE] [--sequence one_leg_jump]
     [--mesh-resolution 128] [--repeats 2] [--warm-bracket METRES] [--horizon 30]
     [--knn-queries 100000] [--knn-neighbours 20]
+python benchmarks/evaluation_cost.py --untrained body|hold --cache CACHE [--preset quick] [--run-decoder] ...
 python benchmarks/evaluation_cost.py [--preset quick] [--knn-queries 100000] [--knn-neighbours 20]
 
 For the first start of an evaluation sequence: the rollout to the horizon (which keeps every
@@ -20,6 +21,10 @@ with the blocked search (the k-NN before the cell list) and with the cell list s
 and the share of queries that fall back to the blocked search; --knn-neighbours times the
 k-NN alone at other k too. Without --run, that section alone on an untrained avatar of
 --preset on the built-in body, in an everyday pose.
+
+--untrained times an untrained row of --preset instead of a run, on the cache's body; those
+skip their decoder, whose output layer is zero (`Avatar.with_zero_decoder_known`), and
+--run-decoder runs it, for the cost before that.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from autoavatar_jax.body.synthetic import everyday_poses, synthetic_body
 from autoavatar_jax.configs import get_config
 from autoavatar_jax.data.cache import Cache
 from autoavatar_jax.evaluate import (
+    UNTRAINED,
     ScanFractions,
     frame_at,
     frame_mesh,
@@ -53,6 +59,7 @@ from autoavatar_jax.evaluate import (
     rollouts,
     start_frames,
     steps_to_compute,
+    untrained_config,
     volume_change_vertices,
 )
 from autoavatar_jax.metrics import cube_offsets, scan_to_prediction_mm
@@ -62,7 +69,7 @@ from autoavatar_jax.model.autoavatar import build_context
 from autoavatar_jax.model.avatar import Avatar
 from autoavatar_jax.model.heights import crossed
 from autoavatar_jax.model.neighbours import build_cell_list, cell_candidates, knn, knn_blocked
-from autoavatar_jax.runs import RunDir, init_state, load_run
+from autoavatar_jax.runs import RunDir, init_state, load_run, untrained_avatar
 
 
 def _timed(fn, repeats: int):
@@ -130,6 +137,10 @@ def main():
     parser.add_argument("--run", default=None, help="a trained run; without it, the k-NN section alone on an "
                                                    "untrained avatar of --preset")
     parser.add_argument("--preset", default="quick", help="the untrained avatar's preset, without --run")
+    parser.add_argument("--untrained", choices=sorted(UNTRAINED), default=None,
+                        help="an untrained row of --preset on --cache's body instead of a run")
+    parser.add_argument("--run-decoder", action="store_true",
+                        help="with --untrained, run the decoder that the row skips (its output is zero)")
     parser.add_argument("--cache", default=None)
     parser.add_argument("--sequence", default="one_leg_jump")
     parser.add_argument("--mesh-resolution", type=int, default=128)
@@ -142,14 +153,23 @@ def main():
     add_allocator_flag(parser)
     args = parser.parse_args()
     other_neighbours = tuple(int(k) for k in args.knn_neighbours.split(",") if k)
-    if args.run is None:
+    if args.run is None and args.untrained is None:
         avatar, frame = untrained_avatar_frame(args.preset)
         report = {"preset": args.preset, "host_allocator": HOST_ALLOCATOR,
                   "knn": knn_cost(avatar, frame, args.knn_queries, args.repeats, other_neighbours)}
         print(json.dumps(report, indent=1))
         return
-    cache = Cache(args.cache or RunDir(args.run).record()["cache"])
-    avatar, run_config = load_run(args.run, cache)
+    if args.untrained is not None:
+        if args.cache is None:
+            sys.exit("error: --untrained needs --cache")
+        cache = Cache(args.cache)
+        run_config = untrained_config(args.untrained, get_config(args.preset))
+        avatar = untrained_avatar(cache, run_config)
+        if args.run_decoder:
+            avatar = dataclasses.replace(avatar, zero_decoder=False)
+    else:
+        cache = Cache(args.cache or RunDir(args.run).record()["cache"])
+        avatar, run_config = load_run(args.run, cache)
     config = avatar.config
     settings = dataclasses.replace(run_config.evaluation, mesh_resolution=args.mesh_resolution,
                                    steps=tuple(s for s in (1, 2, 4, 8, 16) if s < args.horizon) + (args.horizon,))
@@ -165,7 +185,8 @@ def main():
                             config, settings.horizon)
     result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs, settings.warm_bracket),
                                                     args.repeats)
-    report = {"method": config.method, "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
+    report = {"method": config.method, "untrained": args.untrained, "zero_decoder": avatar.zero_decoder,
+              "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
               "warm_bracket": settings.warm_bracket,
               "horizon": settings.horizon, "rollout_s": rollout_seconds, "rollout_first_call_s": rollout_first}
     read = steps_to_compute(config, settings, inside=True)

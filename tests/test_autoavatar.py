@@ -275,6 +275,25 @@ def test_body_prior_starts_at_the_body(context16, small_body, prior_model):
     assert 0.7 < (medians[2] - medians[0]) / 0.02 < 1.3
 
 
+def test_an_untrained_residual_is_skipped_for_the_same_sdf(context16, small_body, prior_model):
+    """On the body prior the decoder's output layer starts at zero: the avatar that knows it
+    (`with_zero_decoder_known`) gives the very SDF of the one that runs the decoder, and one
+    whose output layer moved runs it."""
+    model, _ = small_body
+    config, _, params = prior_model
+    heights = jnp.zeros((config.history, model.num_vertices))
+    poses = jnp.zeros((config.pose_frames, 75))
+    points = jax.random.normal(jax.random.key(1), (3000, 3)) * 0.1 + jnp.asarray(model.v_template).mean(axis=0)
+    avatar = Avatar(params, context16, config)
+    known = avatar.with_zero_decoder_known()
+    assert known.zero_decoder and not avatar.zero_decoder
+    sdf = jax.jit(lambda avatar: avatar.sdf(avatar.frame(heights, poses), points))
+    np.testing.assert_array_equal(sdf(known), sdf(avatar))
+    moved = jax.tree_util.tree_map(lambda x: x, params)
+    moved["params"]["decoder"] = {**params["params"]["decoder"], "out_bias": jnp.float32(1e-3)}
+    assert not Avatar(moved, context16, config).with_zero_decoder_known().zero_decoder
+
+
 def test_the_body_prior_keeps_a_finger_thin_part_its_own_size():
     """Across a cylinder of a finger's radius (8 mm), sampled by observers 8 mm apart, the far
     side's tangent planes face the other way; a blend that reaches them moves the prior's

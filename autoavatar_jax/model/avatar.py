@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from autoavatar_jax.body.uv import from_uv
 from autoavatar_jax.model import additions as A
@@ -43,11 +44,15 @@ from autoavatar_jax.model.frame import (
 @dataclasses.dataclass(frozen=True)
 class Avatar:
     """params, the `AutoAvatar` variables, and for the latent methods the training frames'
-    embeddings (F,*E) under 'embeddings'; context, the body's constants; config static."""
+    embeddings (F,*E) under 'embeddings'; context, the body's constants; config static.
+    zero_decoder (static, `with_zero_decoder_known`): the decoder's output layer is zero, as
+    where training starts on the body prior, so that the decoder gives exactly zero at every
+    point and `sdf` does not run it."""
 
     params: dict
     context: BodyContext
     config: ModelConfig = dataclasses.field(metadata=dict(static=True))
+    zero_decoder: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     @property
     def net(self) -> AutoAvatar:
@@ -115,6 +120,8 @@ class Avatar:
         as it does at evaluation only."""
         indices = frame_neighbours(frame, points, self.config.neighbours)
         distance, cosine = frame_geometry(frame, points, indices)
+        if self.zero_decoder:
+            return A.finish_sdf(self.config, jnp.zeros_like(distance[:, 0]), distance, cosine, frame.features, indices)
         weights = decoder_weights(self.params["params"]["decoder"])
         sdf = decode_projected(weights, project_features(weights, frame.features)[indices], distance, cosine)
         if evaluation and self.config.official_conventions:
@@ -123,6 +130,16 @@ class Avatar:
         if self.config.additions is None:
             return sdf
         return A.finish_sdf(self.config, sdf, distance, cosine, frame.features, indices)
+
+    def with_zero_decoder_known(self) -> Avatar:
+        """This avatar, told whether its decoder's output layer is zero (read from the
+        parameters on the host, so not under a transformation): on the body prior, the decoder's
+        output is then exactly zero at every point (zero weights and bias times finite
+        activations) and `sdf` computes the prior alone, the same values at half the cost."""
+        decoder = self.params["params"]["decoder"]
+        zero = (A.decoder_starts_at_zero(self.config) and not np.any(np.asarray(decoder["out"]))
+                and not np.any(np.asarray(decoder["out_bias"])))
+        return dataclasses.replace(self, zero_decoder=bool(zero))
 
     def sdf_and_gradient(self, frame: Frame, points):
         """The SDF (P,) of a frame at world points (P,3) and its spatial gradient (P,3), what
@@ -199,8 +216,8 @@ def rollout(avatar: Avatar, poses, history, *, hold_extremities: bool = False, o
     pytree, called on every step's frame inside the scan (a training loss); checkpoint
     rematerialises each step in the backward pass, so differentiating the rollout (through
     each re-encoding's root find) keeps one step's memory. warm_bracket > 0 (metres) brackets
-    each re-encoding near the step's latest history first,
-    as evaluation does; training re-encodes with the full bracket.
+    each re-encoding near the step's latest history first
+    (`EvaluationConfig.warm_bracket`, `TrainConfig.warm_bracket`).
     """
     frames = avatar.config.pose_frames
     steps = poses.shape[0] - frames + 1
