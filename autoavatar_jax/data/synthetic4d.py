@@ -27,8 +27,10 @@ other settings is made again, and one not asked for is deleted.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
+import os
 import shutil
 import sys
 import time
@@ -342,13 +344,19 @@ def _generate_owned(out: Path, seed, frames, names, body, settings: CaptureSetti
     todo = [n for n in names if not _finished(truth_dir, n, settings_record)]
     topology = scan_topology(model, settings.vertices) if todo else None
     lengths = {n: min(frames, DEFAULT_LENGTHS[n]) if frames else DEFAULT_LENGTHS[n] for n in todo}
-    with tqdm(total=sum(lengths.values()), desc="synthetic scans", unit="scan", disable=not show_progress) as bar:
-        for name in todo:
-            bar.set_postfix_str(name)
-            (truth_dir / f"{name}.json").unlink(missing_ok=True)
-            shutil.rmtree(formats.scan_dir(out, SUBJECT, name), ignore_errors=True)
-            generate_sequence(out, name, model, topology, seed, frames, settings, bar)
-            files.write_json(truth_dir / f"{name}.json", settings_record, indent=None)
+
+    def make(name: str) -> None:
+        (truth_dir / f"{name}.json").unlink(missing_ok=True)
+        shutil.rmtree(formats.scan_dir(out, SUBJECT, name), ignore_errors=True)
+        generate_sequence(out, name, model, topology, seed, frames, settings, bar)
+        files.write_json(truth_dir / f"{name}.json", settings_record, indent=None)
+
+    # Each sequence draws from its own random stream, so threads make the same files in any
+    # order; numpy, jax and the file writes release the GIL for most of a sequence's work.
+    with tqdm(total=sum(lengths.values()), desc="synthetic scans", unit="scan", disable=not show_progress) as bar, \
+            concurrent.futures.ThreadPoolExecutor(_generation_threads(len(todo))) as pool:
+        for made in [pool.submit(make, name) for name in todo]:
+            made.result()
 
     for name in UNSEEN_MOTIONS:
         poses = motion(name, min(frames, DEFAULT_LENGTHS[name]) if frames else None)
@@ -366,6 +374,12 @@ def _generate_owned(out: Path, seed, frames, names, body, settings: CaptureSetti
                "seconds": round(time.perf_counter() - started, 2)}
     files.write_json(truth_dir / "summary.json", summary)
     return summary
+
+
+def _generation_threads(sequences: int) -> int:
+    """Threads for generating `sequences` sequences: one per available core, at most one a sequence."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(cores, sequences))
 
 
 def _finished(truth_dir: Path, name: str, settings_record: dict) -> bool:
