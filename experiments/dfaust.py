@@ -193,9 +193,10 @@ def artefacts(subject: str, data_root: Path | None, config: ExperimentConfig, me
 
 
 def _paths(out: Path, name: str) -> list[Path]:
-    """The files and folders of one artefact: an evaluation is its scores and kept meshes."""
+    """The files and folders of one artefact: an evaluation is its scores, kept meshes and GIF."""
     if name.startswith("eval/"):
-        return [out / f"{name}.json", out / f"{name}-meshes.npz"]
+        row = name.removeprefix("eval/")
+        return [out / f"{name}.json", out / f"{name}-meshes.npz", out / "renders" / f"rollout_{row}.gif"]
     return [out / name]
 
 
@@ -490,6 +491,8 @@ def _evaluate_avatar(cache: Cache, out: Path, row: str, avatar, evaluation, scan
             scores[split]["training_fit_mm"] = reference
     if keep_meshes:
         report.save_meshes(out / "eval" / f"{row}-meshes.npz", meshes)
+        # Here rather than in the report: beside a training this is off the run's critical path.
+        _render_gif(cache, out / "renders", row, {m.key: m for m in meshes}, evaluation)
     files.write_json(out / "eval" / f"{row}.json", scores)
 
 
@@ -498,21 +501,40 @@ def _gif_sequence(cache: Cache) -> str:
     return cache.split("extrapolation")[0][0]
 
 
-def _render(cache: Cache, out: Path, methods, evaluation) -> None:
-    """renders/<set>_<sequence>_frame<t>_step<s>.png for the first start's reported steps, and
-    renders/rollout_<method>.gif, all made again from the evaluations' meshes, each method's
-    panel named by its label (`report.LABELS`)."""
+def _fitted_body(cache: Cache, name: str, t: int):
+    """The fitted body's mesh, vertices (N,3) and faces (F,3), at frame t of a sequence."""
     body = cache.body()
-    faces = np.asarray(body.faces)
+    return pose_body(body, np.asarray(cache.array(name, "poses")[t : t + 1]))[0][0], np.asarray(body.faces)
+
+
+def _render_gif(cache: Cache, renders: Path, method: str, meshes: dict, evaluation) -> None:
+    """renders/rollout_<method>.gif from a method's kept meshes ({`MeshRecord.key`: record}):
+    every step of the first extrapolation start beside its scans, if all were kept."""
+    gif_name = _gif_sequence(cache)
+    gif = sorted((m for m in meshes.values() if (m.split, m.sequence) == ("extrapolation", gif_name)),
+                 key=lambda m: m.step)
+    if len(gif) < evaluation.horizon:
+        return
+    frames = [m.start + m.step - 1 for m in gif]
+    renders.mkdir(parents=True, exist_ok=True)
+    report.render_rollout_gif(renders / f"rollout_{method}.gif", [(m.vertices, m.faces) for m in gif],
+                              [cache.scan(gif_name, t) for t in frames],
+                              [_fitted_body(cache, gif_name, t) for t in frames])
+
+
+def _render(cache: Cache, out: Path, methods, evaluation) -> None:
+    """renders/<set>_<sequence>_frame<t>_step<s>.png for the first start's reported steps, made
+    again from the evaluations' meshes, each method's panel named by its label
+    (`report.LABELS`), beside renders/rollout_<method>.gif, each evaluation's own (made here
+    from its meshes where it is missing)."""
     meshes = {method: report.load_meshes(out / "eval" / f"{method}-meshes.npz") for method in methods}
     renders = out / "renders"
+    renders.mkdir(parents=True, exist_ok=True)
     # Renders of an earlier evaluation's steps or methods would be shown beside these.
-    shutil.rmtree(renders, ignore_errors=True)
-    renders.mkdir(parents=True)
-
-    def fitted(name, t):
-        poses = cache.array(name, "poses")
-        return pose_body(body, np.asarray(poses[t : t + 1]))[0][0], faces
+    gifs = {f"rollout_{method}.gif" for method in methods}
+    for path in renders.iterdir():
+        if path.name not in gifs:
+            path.unlink() if path.is_file() else shutil.rmtree(path)
 
     keys = sorted({key for kept in meshes.values() for key in kept})
     shown_steps = {evaluation.steps[0], evaluation.steps[len(evaluation.steps) // 2], evaluation.steps[-1]}
@@ -524,16 +546,10 @@ def _render(cache: Cache, out: Path, methods, evaluation) -> None:
         predictions = {report.LABELS[m]: (meshes[m][key].vertices, meshes[m][key].faces)
                        for m in methods if key in meshes[m]}
         report.render_comparison(renders / f"{split}_{name}_frame{t:04d}_step{step:02d}.png", cache.scan(name, t),
-                                 predictions, fitted(name, t), f"{name} frame {t}, rollout step {step}")
-    gif_name = _gif_sequence(cache)
+                                 predictions, _fitted_body(cache, name, t), f"{name} frame {t}, rollout step {step}")
     for method in methods:
-        gif = sorted((m for m in meshes[method].values() if (m.split, m.sequence) == ("extrapolation", gif_name)),
-                     key=lambda m: m.step)
-        if len(gif) < evaluation.horizon:
-            continue
-        frames = [m.start + m.step - 1 for m in gif]
-        report.render_rollout_gif(renders / f"rollout_{method}.gif", [(m.vertices, m.faces) for m in gif],
-                                  [cache.scan(gif_name, t) for t in frames], [fitted(gif_name, t) for t in frames])
+        if not (renders / f"rollout_{method}.gif").is_file():
+            _render_gif(cache, renders, method, meshes[method], evaluation)
 
 
 if __name__ == "__main__":
