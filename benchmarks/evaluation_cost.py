@@ -166,7 +166,7 @@ def main():
         run_config = untrained_config(args.untrained, get_config(args.preset))
         avatar = untrained_avatar(cache, run_config)
         if args.run_decoder:
-            avatar = dataclasses.replace(avatar, zero_decoder=False)
+            avatar = dataclasses.replace(avatar, zero_decoder=jnp.asarray(False))
     else:
         cache = Cache(args.cache or RunDir(args.run).record()["cache"])
         avatar, run_config = load_run(args.run, cache)
@@ -185,7 +185,7 @@ def main():
                             config, settings.horizon)
     result, rollout_first, rollout_seconds = _timed(lambda: rollouts(avatar, inputs, settings.warm_bracket),
                                                     args.repeats)
-    report = {"method": config.method, "untrained": args.untrained, "zero_decoder": avatar.zero_decoder,
+    report = {"method": config.method, "untrained": args.untrained, "zero_decoder": bool(avatar.zero_decoder),
               "sequence": args.sequence, "start": start, "host_allocator": HOST_ALLOCATOR,
               "warm_bracket": settings.warm_bracket,
               "horizon": settings.horizon, "rollout_s": rollout_seconds, "rollout_first_call_s": rollout_first}

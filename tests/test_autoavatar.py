@@ -277,8 +277,8 @@ def test_body_prior_starts_at_the_body(context16, small_body, prior_model):
 
 def test_an_untrained_residual_is_skipped_for_the_same_sdf(context16, small_body, prior_model):
     """On the body prior the decoder's output layer starts at zero: the avatar that knows it
-    (`with_zero_decoder_known`) gives the very SDF of the one that runs the decoder, and one
-    whose output layer moved runs it."""
+    (`with_zero_decoder_known`) gives the very SDF of the one that runs the decoder, by the same
+    compiled program as an avatar whose output layer moved and that runs it."""
     model, _ = small_body
     config, _, params = prior_model
     heights = jnp.zeros((config.history, model.num_vertices))
@@ -286,12 +286,16 @@ def test_an_untrained_residual_is_skipped_for_the_same_sdf(context16, small_body
     points = jax.random.normal(jax.random.key(1), (3000, 3)) * 0.1 + jnp.asarray(model.v_template).mean(axis=0)
     avatar = Avatar(params, context16, config)
     known = avatar.with_zero_decoder_known()
-    assert known.zero_decoder and not avatar.zero_decoder
-    sdf = jax.jit(lambda avatar: avatar.sdf(avatar.frame(heights, poses), points))
+    assert bool(known.zero_decoder) and avatar.zero_decoder is None
+    sdf = jit_once(lambda avatar: avatar.sdf(avatar.frame(heights, poses), points))
     np.testing.assert_array_equal(sdf(known), sdf(avatar))
     moved = jax.tree_util.tree_map(lambda x: x, params)
     moved["params"]["decoder"] = {**params["params"]["decoder"], "out_bias": jnp.float32(1e-3)}
-    assert not Avatar(moved, context16, config).with_zero_decoder_known().zero_decoder
+    moved_known = Avatar(moved, context16, config).with_zero_decoder_known()
+    assert not bool(moved_known.zero_decoder)
+    traces = sdf._cache_size()
+    np.testing.assert_allclose(sdf(moved_known), sdf(known) + 1e-3, atol=1e-6)
+    assert sdf._cache_size() == traces
 
 
 def test_the_body_prior_keeps_a_finger_thin_part_its_own_size():

@@ -45,14 +45,15 @@ from autoavatar_jax.model.frame import (
 class Avatar:
     """params, the `AutoAvatar` variables, and for the latent methods the training frames'
     embeddings (F,*E) under 'embeddings'; context, the body's constants; config static.
-    zero_decoder (static, `with_zero_decoder_known`): the decoder's output layer is zero, as
-    where training starts on the body prior, so that the decoder gives exactly zero at every
-    point and `sdf` does not run it."""
+    zero_decoder (`with_zero_decoder_known`), a () bool array or None (not known): whether the
+    decoder's output layer is zero, as where training starts on the body prior, so that the
+    decoder gives exactly zero at every point and `sdf` does not run it. Traced, not static,
+    so that untrained and trained avatars share their compiled programs."""
 
     params: dict
     context: BodyContext
     config: ModelConfig = dataclasses.field(metadata=dict(static=True))
-    zero_decoder: bool = dataclasses.field(default=False, metadata=dict(static=True))
+    zero_decoder: jax.Array | None = None
 
     @property
     def net(self) -> AutoAvatar:
@@ -120,8 +121,15 @@ class Avatar:
         as it does at evaluation only."""
         indices = frame_neighbours(frame, points, self.config.neighbours)
         distance, cosine = frame_geometry(frame, points, indices)
-        if self.zero_decoder:
-            return A.finish_sdf(self.config, jnp.zeros_like(distance[:, 0]), distance, cosine, frame.features, indices)
+        decoded = functools.partial(self._decoded_sdf, frame, distance, cosine, indices, evaluation)
+        if self.zero_decoder is None:
+            return decoded()
+        # The predicate is the avatar's, never batched, so under vmap too one branch runs.
+        return jax.lax.cond(self.zero_decoder, lambda: A.finish_sdf(self.config, jnp.zeros_like(distance[:, 0]),
+                                                                    distance, cosine, frame.features, indices),
+                            decoded)
+
+    def _decoded_sdf(self, frame: Frame, distance, cosine, indices, evaluation: bool):
         weights = decoder_weights(self.params["params"]["decoder"])
         sdf = decode_projected(weights, project_features(weights, frame.features)[indices], distance, cosine)
         if evaluation and self.config.official_conventions:
@@ -135,11 +143,13 @@ class Avatar:
         """This avatar, told whether its decoder's output layer is zero (read from the
         parameters on the host, so not under a transformation): on the body prior, the decoder's
         output is then exactly zero at every point (zero weights and bias times finite
-        activations) and `sdf` computes the prior alone, the same values at half the cost."""
+        activations) and `sdf` computes the prior alone, the same values at half the cost.
+        Only for evaluating: `sdf`'s gradient in the decoder's parameters is not the
+        decoder's where it is skipped, so training builds its avatars without it."""
         decoder = self.params["params"]["decoder"]
         zero = (A.decoder_starts_at_zero(self.config) and not np.any(np.asarray(decoder["out"]))
                 and not np.any(np.asarray(decoder["out_bias"])))
-        return dataclasses.replace(self, zero_decoder=bool(zero))
+        return dataclasses.replace(self, zero_decoder=jnp.asarray(zero))
 
     def sdf_and_gradient(self, frame: Frame, points):
         """The SDF (P,) of a frame at world points (P,3) and its spatial gradient (P,3), what
