@@ -33,6 +33,7 @@ import json
 import os
 import shutil
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -348,13 +349,14 @@ def _generate_owned(out: Path, seed, frames, names, body, settings: CaptureSetti
     def make(name: str) -> None:
         (truth_dir / f"{name}.json").unlink(missing_ok=True)
         shutil.rmtree(formats.scan_dir(out, SUBJECT, name), ignore_errors=True)
-        generate_sequence(out, name, model, topology, seed, frames, settings, bar)
+        generate_sequence(out, name, model, topology, seed, frames, settings, progress)
         files.write_json(truth_dir / f"{name}.json", settings_record, indent=None)
 
     # Each sequence draws from its own random stream, so threads make the same files in any
     # order; numpy, jax and the file writes release the GIL for most of a sequence's work.
     with tqdm(total=sum(lengths.values()), desc="synthetic scans", unit="scan", disable=not show_progress) as bar, \
             concurrent.futures.ThreadPoolExecutor(_generation_threads(len(todo))) as pool:
+        progress = _SharedProgress(bar)
         for made in [pool.submit(make, name) for name in todo]:
             made.result()
 
@@ -374,6 +376,17 @@ def _generate_owned(out: Path, seed, frames, names, body, settings: CaptureSetti
                "seconds": round(time.perf_counter() - started, 2)}
     files.write_json(truth_dir / "summary.json", summary)
     return summary
+
+
+class _SharedProgress:
+    """A progress bar that several threads advance: tqdm's own counter is not locked."""
+
+    def __init__(self, bar):
+        self._bar, self._lock = bar, threading.Lock()
+
+    def update(self, n: int = 1) -> None:
+        with self._lock:
+            self._bar.update(n)
 
 
 def _generation_threads(sequences: int) -> int:

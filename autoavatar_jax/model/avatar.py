@@ -124,7 +124,7 @@ class Avatar:
         decoded = functools.partial(self._decoded_sdf, frame, distance, cosine, indices, evaluation)
         if self.zero_decoder is None:
             return decoded()
-        # The predicate is the avatar's, never batched, so under vmap too one branch runs.
+        # Under vmap over anything but avatars (starts, lines) the predicate stays unbatched, so one branch runs.
         return jax.lax.cond(self.zero_decoder, lambda: A.finish_sdf(self.config, jnp.zeros_like(distance[:, 0]),
                                                                     distance, cosine, frame.features, indices),
                             decoded)
