@@ -1,4 +1,5 @@
-"""Process-wide settings of the host's memory allocator. Nothing applies them on import: each
+"""The host's cores available to this process (`available_cores`), and process-wide settings
+of the host's memory allocator. Nothing applies them on import: each
 command calls `keep_freed_host_memory` at the start of its `main()` (`experiments.dfaust`,
 `experiments.animate`, `autoavatar_jax.train`, `autoavatar_jax.data.prepare`), the benchmarks
 before their imports (`allocator_choice`) and the tests in their conftest.
@@ -15,12 +16,18 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
 
 # mallopt's parameters, from glibc's malloc.h. Its values are C ints: the trim threshold -1
 # becomes (size_t) -1 inside glibc, i.e. never trim (a larger Python int would not fit).
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -2, -4, -8
 _SETTINGS = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, -1), (_M_TOP_PAD, 1 << 28))
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS has one), at least 1."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def keep_freed_host_memory() -> bool:

@@ -492,7 +492,7 @@ def _evaluate_avatar(cache: Cache, out: Path, row: str, avatar, evaluation, scan
     if keep_meshes:
         report.save_meshes(out / "eval" / f"{row}-meshes.npz", meshes)
         # Here rather than in the report: beside a training this is off the run's critical path.
-        _render_gif(cache, out / "renders", row, {m.key: m for m in meshes}, evaluation)
+        _render_gif(cache, out / "renders", row, meshes, evaluation)
     files.write_json(out / "eval" / f"{row}.json", scores)
 
 
@@ -507,11 +507,11 @@ def _fitted_body(cache: Cache, name: str, t: int):
     return pose_body(body, np.asarray(cache.array(name, "poses")[t : t + 1]))[0][0], np.asarray(body.faces)
 
 
-def _render_gif(cache: Cache, renders: Path, method: str, meshes: dict, evaluation) -> None:
-    """renders/rollout_<method>.gif from a method's kept meshes ({`MeshRecord.key`: record}):
-    every step of the first extrapolation start beside its scans, if all were kept."""
+def _render_gif(cache: Cache, renders: Path, method: str, meshes, evaluation) -> None:
+    """renders/rollout_<method>.gif from a method's kept meshes (`report.MeshRecord`s): every
+    step of the first extrapolation start beside its scans, if all were kept."""
     gif_name = _gif_sequence(cache)
-    gif = sorted((m for m in meshes.values() if (m.split, m.sequence) == ("extrapolation", gif_name)),
+    gif = sorted((m for m in meshes if (m.split, m.sequence) == ("extrapolation", gif_name)),
                  key=lambda m: m.step)
     if len(gif) < evaluation.horizon:
         return
@@ -549,7 +549,7 @@ def _render(cache: Cache, out: Path, methods, evaluation) -> None:
                                  predictions, _fitted_body(cache, name, t), f"{name} frame {t}, rollout step {step}")
     for method in methods:
         if not (renders / f"rollout_{method}.gif").is_file():
-            _render_gif(cache, renders, method, meshes[method], evaluation)
+            _render_gif(cache, renders, method, meshes[method].values(), evaluation)
 
 
 if __name__ == "__main__":

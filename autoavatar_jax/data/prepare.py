@@ -66,7 +66,7 @@ from autoavatar_jax.data.cache import (
     body_digest,
     expected_shapes,
 )
-from autoavatar_jax.host import keep_freed_host_memory
+from autoavatar_jax.host import available_cores, keep_freed_host_memory
 
 # Fewer frames than this are prepared in this process: a spawned worker's start (its imports,
 # seconds) outweighs sharing them (docs/experiments.md, section 4).
@@ -576,8 +576,7 @@ def _worker_pool(workers: int | None, frames: int):
     available core), or None to prepare them here. Spawned, not forked: this process runs
     jax's threads."""
     if workers is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        workers = cores if frames >= PARALLEL_FROM_FRAMES else 1
+        workers = available_cores() if frames >= PARALLEL_FROM_FRAMES else 1
     if workers == 1:
         return None
     return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))

@@ -30,7 +30,6 @@ import argparse
 import concurrent.futures
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import threading
@@ -55,6 +54,7 @@ from autoavatar_jax.configs import add_config_arguments, config_from_arguments
 from autoavatar_jax.data import formats
 from autoavatar_jax.data.motions import DEFAULT_LENGTHS, FPS, UNSEEN_MOTIONS, motion
 from autoavatar_jax.data.softtissue import default_regions, deform, simulate
+from autoavatar_jax.host import available_cores
 
 SUBJECT = "90001"
 GENDER = "male"
@@ -391,8 +391,7 @@ class _SharedProgress:
 
 def _generation_threads(sequences: int) -> int:
     """Threads for generating `sequences` sequences: one per available core, at most one a sequence."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return max(1, min(cores, sequences))
+    return max(1, min(available_cores(), sequences))
 
 
 def _finished(truth_dir: Path, name: str, settings_record: dict) -> bool:
